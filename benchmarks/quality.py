@@ -8,6 +8,11 @@ Prints one table (set x method x metrics) and writes everything as JSON.
 
     python benchmarks/quality.py --out bench/quality            # every set, both methods
     python benchmarks/quality.py --sets templeSparseRing --methods planesweep --max-size 640
+    python benchmarks/quality.py --methods cider-adapt --num-depths 96   # `cider adapt` first
+
+Methods: ``planesweep``, ``cider`` (the given or packaged weights), ``cider-adapt`` (`cider adapt`
+on the workspace first, all loss terms), ``cider-adapt-photo`` (adapt without the keypoint term:
+no SfM points used, photometric and smoothness only).
 """
 from __future__ import annotations
 
@@ -22,7 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cider_pipeline import depth, evaluate, fuse, sfm  # noqa: E402
+from cider_pipeline import adapt, depth, evaluate, fuse, sfm  # noqa: E402
 from cider_pipeline.utils import write_json  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
@@ -54,8 +59,15 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         ws = out / m
         if not ws.exists():
             shutil.copytree(gt_ws, ws, ignore=shutil.ignore_patterns("depth", "stereo", "fused.ply", "sfm"))
+        adapted = None
+        if m.startswith("cider-adapt"):
+            t = time.time()
+            adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False,
+                                 sparse_weight=0.0 if m == "cider-adapt-photo" else None)
+            adapted["wall_seconds"] = time.time() - t
         t = time.time()
-        d = depth.main(ws, "default", method=m, checkpoint=args.checkpoint, max_size=args.max_size,
+        ck = None if adapted is not None and not adapted["kept_original"] else args.checkpoint
+        d = depth.main(ws, "default", method="cider" if m.startswith("cider") else m, checkpoint=ck, max_size=args.max_size,
                        num_depths=args.num_depths, num_views=args.num_views, progress=False)
         t_depth = time.time() - t
         f = fuse.main(ws, progress=False)
@@ -68,6 +80,8 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
                              "cloud": {k: cl.get(k) for k in ("precision", "recall", "fscore", "mean_accuracy",
                                                                "mean_completeness", "hull_precision",
                                                                "threshold", "points")}}
+        if adapted is not None:
+            res["methods"][m]["adapt"] = adapted
     return res
 
 
@@ -109,6 +123,7 @@ def main(argv=None):
     ap.add_argument("--max-size", type=int, default=None)
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
+    ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     results = []

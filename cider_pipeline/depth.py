@@ -217,8 +217,13 @@ def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int],
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
          device: str = "auto", overwrite: bool = False, progress: bool = True,
-         views_subset: list[int] | None = None) -> dict:
-    """Compute depth maps for every view of ``workspace_dir``; returns a summary dict."""
+         views_subset: list[int] | None = None, use_adapted: bool = True) -> dict:
+    """Compute depth maps for every view of ``workspace_dir``; returns a summary dict.
+
+    Without ``checkpoint``, the network uses the workspace's adapted weights
+    (``OUT/adapt/cider.pt``, written by ``cider adapt``) when they exist and ``use_adapted``,
+    else the packaged checkpoint.
+    """
     from tqdm import tqdm
 
     if conf not in confs:
@@ -241,9 +246,16 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     dev = pick_device(device)
     t0 = time.time()
 
+    weights_source = None
     if method == "cider":
+        from .adapt import adapted_weights_path
         from .model.optimize import for_inference
 
+        weights_source = "given" if checkpoint is not None else "packaged"
+        if checkpoint is None and use_adapted and adapted_weights_path(root).exists():
+            checkpoint = adapted_weights_path(root)
+            weights_source = "adapted"
+            logger.info("depth: using the weights adapted to this workspace (%s)", checkpoint)
         model, meta = load_network(checkpoint)
         model = for_inference(model.eval()).to(dev)
         if meta["random"]:
@@ -308,5 +320,5 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),
         "no_sources": no_sources, "random_weights": bool(meta.get("random")),
-        "method": method, "device": str(dev), "seconds": time.time() - t0, **c,
+        "method": method, "device": str(dev), "seconds": time.time() - t0, "weights": weights_source, **c,
     }

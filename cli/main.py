@@ -121,7 +121,8 @@ def depth_options(f):
         click.option("--method", type=click.Choice(["cider", "planesweep"]), default="cider", show_default=True,
                      help="The CIDER network, or the classical plane-sweep baseline."),
         click.option("--checkpoint", type=click.Path(), default=None,
-                     help="Network weights (default: the packaged checkpoint)."),
+                     help="Network weights (default: the workspace's adapted weights if `cider adapt` "
+                          "wrote them, else the packaged checkpoint)."),
         click.option("--max-size", type=int, default=None,
                      help="Longest image side fed to the network (default: the preset's, 1600)."),
         click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default 192)."),
@@ -129,6 +130,8 @@ def depth_options(f):
                      help="Views per depth map N, the reference included (default 5)."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
+        click.option("--no-adapted", is_flag=True,
+                     help="Ignore the workspace's adapted weights (OUT/adapt/cider.pt from `cider adapt`)."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -169,7 +172,7 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      device=o["device"], overwrite=overwrite)
+                      device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"))
 
 
 def _run_fuse(out, o, overwrite, output=None):
@@ -191,7 +194,34 @@ def _report_sfm(s):
         click.echo(f"  another model was not kept: {m}")
 
 
+def _run_adapt(out, o, overwrite, preset="default", progress=True, **kw):
+    from cider_pipeline import adapt
+
+    return adapt.main(out, preset, checkpoint=o.get("checkpoint"), device=o.get("device", "auto"),
+                      overwrite=overwrite, progress=progress, **kw)
+
+
+def _report_adapt(s):
+    if s.get("skipped"):
+        click.echo("adapt: up to date (skipped; --overwrite to redo)")
+    before, after = s["val_before"]["photometric"], s["val_after"]["photometric"]
+    click.echo(f"adapt: {s['iterations']} iterations in {s['seconds']:.0f} s ({s['stopped']}); "
+               f"validation photometric loss {before:.4f} -> {after:.4f} "
+               f"on {s['val_views']} held-out views")
+    kb, ka = s["val_before"].get("keypoint_rel_error"), s["val_after"].get("keypoint_rel_error")
+    if kb is not None and ka is not None:
+        click.echo(f"  keypoint relative depth error {100 * kb:.2f} % -> {100 * ka:.2f} %")
+    for v in s.get("skipped_views") or []:
+        click.echo(f"  skipped view {v['view']} ({v['name']}): {v['reason']}")
+    if s["kept_original"]:
+        click.echo("adapt: kept the starting weights (adaptation did not improve the validation views)")
+    else:
+        click.echo(f"adapt: adapted weights written to {s['output']} (`cider depth` uses them)")
+
+
 def _report_depth(s):
+    if s.get("weights") == "adapted":
+        click.echo("depth: using the weights adapted to this workspace (OUT/adapt/cider.pt)")
     click.echo(f"depth: {s['computed']} views computed, {s['skipped']} up to date "
                f"({s['method']}, {s['device']}, D={s['num_depths']}, N={s['num_views']}, max size {s['max_size']})")
     if s.get("random_weights"):
@@ -255,17 +285,57 @@ def fuse(out, output, overwrite, **o):
         _report_fuse(_run_fuse(out, o, overwrite, output))
 
 
+ADAPT_HELP = {
+    "preset": "Adapt preset: default (300 iterations, 256x192 crops, N=4, D=64, at most 10 min) "
+              "or fast (100 iterations, 192x160, N=3, D=48, at most 4 min).",
+}
+
+
+@cli.command()
+@click.argument("out", type=click.Path())
+@click.option("--preset", type=click.Choice(["fast", "default"]), default="default", show_default=True,
+              help=ADAPT_HELP["preset"])
+@click.option("--checkpoint", type=click.Path(), default=None,
+              help="Starting weights (default: the packaged checkpoint).")
+@click.option("--iterations", type=int, default=None, help="Training iterations (default: the preset's).")
+@click.option("--max-minutes", type=float, default=None, help="Stop after this many minutes.")
+@click.option("--lr", type=float, default=None, help="Adam learning rate (default 1e-4).")
+@click.option("--num-depths", type=int, default=None, help="Depth hypotheses D while adapting.")
+@click.option("--crop", type=(int, int), default=None, help="Training crop WIDTH HEIGHT (multiples of 4).")
+@click.option("--sparse-weight", type=float, default=None,
+              help="Weight of the SfM keypoint depth term (default 1; 0 = photometric only).")
+@click.option("--smoothness-weight", type=float, default=None, help="Weight of the smoothness term (default 0.01).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
+@click.option("--overwrite", is_flag=True, help="Adapt again even when the workspace's result is up to date.")
+@handle_errors
+def adapt(out, preset, checkpoint, device, overwrite, **kw):
+    """Fine-tune the network on the photos of the workspace OUT (no ground truth needed).
+
+    Self-supervised: photometric consistency of each view with its sources warped through the
+    predicted depth, edge-aware smoothness, and the depth of the SfM keypoints. A share of the
+    views is held out; the adapted weights are written to OUT/adapt/cider.pt only when they
+    beat the starting weights there, and `cider depth` then uses them (--no-adapted to not).
+    """
+    with workspace_lock(out, create=False):
+        _report_adapt(_run_adapt(out, {"checkpoint": checkpoint, "device": device}, overwrite, preset, **kw))
+
+
 @cli.command()
 @click.argument("photos", type=click.Path())
 @click.argument("out", type=click.Path())
 @sfm_options
 @depth_options
 @fuse_options
+@click.option("--adapt", "do_adapt", is_flag=True,
+              help="Run `cider adapt` (self-supervised fine-tuning on these photos) before depth.")
+@click.option("--adapt-preset", type=click.Choice(["fast", "default"]), default="default", show_default=True,
+              help="Preset of --adapt.")
 @click.option("--overwrite", is_flag=True, help="Redo every stage.")
 @click.pass_context
 @handle_errors
 def reconstruct(ctx, photos, out, overwrite, **o):
-    """Everything: sfm, depth and fuse from PHOTOS into the workspace OUT.
+    """Everything: sfm, (adapt,) depth and fuse from PHOTOS into the workspace OUT.
 
     Stages already done are skipped, so an interrupted run resumes where it stopped.
     """
@@ -279,6 +349,10 @@ def _reconstruct(ctx, photos, out, overwrite, o):
     s = _run_sfm(photos, out, o, overwrite, ctx.obj["verbose"])
     times["sfm"] = time.time() - t
     _report_sfm(s)
+    if o.get("do_adapt"):
+        t = time.time()
+        _report_adapt(_run_adapt(out, o, overwrite, o["adapt_preset"]))
+        times["adapt"] = time.time() - t
     t = time.time()
     d = _run_depth(out, o, overwrite)
     times["depth"] = time.time() - t

@@ -15,7 +15,11 @@ Guard rails:
   photometric loss of the last head before training and every ``val_every`` iterations;
   training stops early after ``patience`` validations without improvement;
 * the weights with the best validation score are written only when that score beats the
-  starting weights'; otherwise no adapted weights are written and depth keeps the start.
+  starting weights' and, where the held-out views have SfM keypoints, their relative depth
+  error at the keypoints is not higher than the start's; otherwise no adapted weights are
+  written and depth keeps the start.  (On synthetic scenes with weak textures we saw the
+  photometric loss fall below that of the true depth while depth drifted by 2-3 %: the
+  photometric score alone is not a safe guard.)
 
 Files (beside the workspace's other outputs)::
 
@@ -406,6 +410,12 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     bar.close()
     log.close()
     improved = best["photometric"] < initial["photometric"] * (1 - c["min_improvement"])
+    kb, ka = initial.get("keypoint_rel_error"), best.get("keypoint_rel_error")
+    if improved and kb is not None and ka is not None and ka > kb:
+        # photometric consistency can improve while depth gets worse (weak texture lets
+        # depth drift); the held-out views' SfM keypoints are an independent check
+        improved = False
+        stopped += "; the held-out keypoint error rose"
     result = {"iterations": it, "stopped": stopped, "val_before": initial, "val_after": best,
               "kept_original": not improved, "seconds": time.time() - t0,
               "train_views": len(train_views), "val_views": len(val_views),

@@ -389,6 +389,13 @@ def _reconstruct(ctx, photos, out, overwrite, o):
 @click.option("--init", "init_checkpoint", type=click.Path(), default=None,
               help="Start from these weights (fine-tuning).")
 @click.option("--max-minutes", type=float, default=None, help="Stop (and save) after this many minutes.")
+@click.option("--self-supervised", "self_supervised", multiple=True, type=click.Path(),
+              help="A workspace of real photos (from `cider sfm`) whose views add self-supervised batches "
+                   "(the losses of `cider adapt`); repeatable.")
+@click.option("--self-every", type=int, default=4, show_default=True,
+              help="Add a self-supervised batch every this many iterations.")
+@click.option("--self-weight", type=float, default=0.1, show_default=True,
+              help="Weight of the self-supervised loss against the supervised one.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--export", "export_path", type=click.Path(), default=None,
               help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration) to this checkpoint.")
@@ -401,6 +408,7 @@ def train(run_dir, preset, export_path, **o):
         e = loop.export_last(run_dir, export_path)
         click.echo(f"train: iteration {e['iteration']} of {run_dir} written to {export_path}")
         return
+    o["self_supervised"] = list(o["self_supervised"]) or None
     s = loop.main(run_dir, preset, **o)
     click.echo(f"train: {s['iterations']} iterations in {s['seconds']:.0f} s; best validation share "
                f"within 1 %: {s['best_val_within_1']:.3f}; weights in {run_dir}/best.pt")

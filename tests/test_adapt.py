@@ -215,3 +215,14 @@ def test_cli_adapt_reports_and_fails_cleanly(tmp_path, scene_ws):
     assert "kept the starting weights" in r.output
     log = [json.loads(x) for x in (root / "adapt" / "log.jsonl").read_text().splitlines()]
     assert log[0]["start"] and "val" in log[0]
+
+
+def test_guard_rail_keeps_the_start_when_held_out_keypoints_get_worse(scene_ws, monkeypatch):
+    root, _ = scene_ws
+    scores = iter([{"photometric": 0.2, "keypoint_rel_error": 0.01}] +
+                  [{"photometric": 0.1, "keypoint_rel_error": 0.02}] * 10)
+    monkeypatch.setattr(adapt, "validate", lambda *a, **k: next(scores))
+    r = adapt.main(root, "fast", **_quick(iterations=2))
+    assert r["val_after"]["photometric"] < r["val_before"]["photometric"]  # photometric alone would accept
+    assert r["kept_original"] and "keypoint" in r["stopped"]
+    assert not adapt.adapted_weights_path(root).exists()

@@ -131,13 +131,39 @@ def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: 
         torch.save(state, tmp)
 
 
+def _self_supervised_loss(model, real: list, seed: int, it: int, num_depths: int, dev):
+    """The self-supervised loss on a crop of a real workspace view (chosen from seed and iteration)."""
+    from ..model.selfsup import SelfSupWeights, selfsup_loss
+
+    rng = np.random.default_rng([seed, it, 1])
+    data = real[int(rng.integers(len(real)))]
+    views = sorted(data.usable)
+    b = data.sample(views[int(rng.integers(len(views)))], rng)
+    out = model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
+                b["depth_min"].to(dev), b["depth_max"].to(dev), num_depths, all_heads=True)
+    ac = data.c
+    w = SelfSupWeights(ssim_alpha=ac["ssim_alpha"], gradient=ac["gradient"], best_k=ac["best_k"],
+                       smoothness=ac["smoothness"], sparse=ac["sparse"])
+    uv = [u.to(dev) if u is not None else None for u in b["uv"]]
+    z = [x.to(dev) if x is not None else None for x in b["z"]]
+    return selfsup_loss(out["depths"], b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
+                        b["t"].to(dev), w, uv, z)
+
+
 def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: int | None = None,
          num_depths: int | None = None, crop: tuple[int, int] | None = None,
          batch_size: int | None = None, optimizer: str | None = None, lr: float | None = None,
          num_scenes: int | None = None, variant: str = "cider", seed: int = 0,
          resume: bool = False, init_checkpoint=None, device: str = "auto", progress: bool = True,
-         max_minutes: float | None = None) -> dict:
-    """Train (or resume training) into ``run_dir``; returns a summary with the best validation."""
+         max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
+         self_weight: float = 0.1) -> dict:
+    """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
+
+    ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
+    depth) to mix in: every ``self_every``-th iteration adds ``self_weight`` times the
+    self-supervised loss of ``cider adapt`` (:mod:`cider_pipeline.model.selfsup`) on a crop
+    of one of their views to the supervised loss.
+    """
     from tqdm import tqdm
 
     from ..depth import pick_device
@@ -154,6 +180,11 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         if v is not None:
             c[k] = v
     c["variant"], c["seed"], c["data"] = variant, seed, data
+    if self_supervised:
+        c["self_supervised"] = [str(p) for p in self_supervised]
+        c["self_every"], c["self_weight"] = int(self_every), float(self_weight)
+        if c["self_every"] < 1 or c["self_weight"] < 0:
+            raise CiderError("--self-every must be >= 1 and --self-weight >= 0")
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     dev = pick_device(device)
@@ -169,6 +200,17 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         val_set = MVSDataset(val_dir, num_views=c["num_views"], num_depths=c["num_depths"],
                              crop=None, augment=False, seed=seed)
         val_loader = torch.utils.data.DataLoader(val_set, batch_size=1, shuffle=False)
+
+    real = []
+    if self_supervised:
+        from ..adapt import AdaptData, confs as adapt_confs
+
+        ac = dict(adapt_confs["default"], crop=list(c["crop"]), num_views=c["num_views"])
+        for p in self_supervised:
+            d = AdaptData(Path(p), ac)
+            if len(d.usable) == 0:
+                raise CiderError(f"{p}: no view with overlapping sources for self-supervised batches")
+            real.append(d)
 
     config = PRESETS[variant]
     model = CIDER(config)
@@ -218,6 +260,10 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
                 loss, _ = cider_loss([d / scale for d in out["depths"]], gt / scale, mask)
             else:
                 loss, _ = cider_loss(out["depths"], gt, mask)
+            ss_terms = None
+            if real and (it + 1) % c["self_every"] == 0:
+                loss_ss, ss_terms = _self_supervised_loss(model, real, seed, it, D, dev)
+                loss = loss + c["self_weight"] * loss_ss
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -231,6 +277,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
                 rec = {"iter": it, "loss": lv, "loss_ema": ema, "lr": sched.get_last_lr()[0],
                        "within_1": m["within_1"], "abs_rel_median": m["rel_median"],
                        "elapsed_s": time.time() - t_start}
+                if ss_terms is not None:
+                    rec["self_supervised"] = ss_terms
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 bar.set_postfix(loss=f"{ema:.4f}", w1=f"{m['within_1']:.2f}")

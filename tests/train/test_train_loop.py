@@ -64,3 +64,25 @@ def test_the_same_seed_gives_the_same_run(tmp_path):
         out.append(load_checkpoint(tmp_path / f"w{k}.pt")[0].state_dict())
     for name, t in out[0].items():
         assert torch.equal(t, out[1][name]), name
+
+
+def test_self_supervised_batches_from_a_real_workspace_are_mixed_in(tmp_path):
+    from cider_pipeline.train.synthetic import SceneConfig, generate_scene, write_scene_mvsnet
+
+    scene = generate_scene(5, SceneConfig(num_views=3, width=96, height=64, rig="ring"))
+    real = write_scene_mvsnet(scene, tmp_path / "real")  # stands for a `cider sfm` workspace
+    weights = []
+    for k, mix in enumerate((None, [real], [real])):
+        run = tmp_path / f"run{k}"
+        loop.main(run, "tiny", iterations=5, num_scenes=1, seed=3, progress=False,
+                  self_supervised=mix, self_every=5, self_weight=1.0)
+        loop.export_last(run, tmp_path / f"w{k}.pt")
+        weights.append(load_checkpoint(tmp_path / f"w{k}.pt")[0].state_dict())
+        if mix:
+            log = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+            ss = [r["self_supervised"] for r in log if "self_supervised" in r]
+            assert ss and all(r["photometric"] > 0 for r in ss)  # iteration 5 is logged and mixed
+    name = "feature.layers.0.0.weight"
+    assert not torch.equal(weights[0][name], weights[1][name])   # the real batches changed the run
+    for n, t in weights[1].items():                               # and it is still deterministic
+        assert torch.equal(t, weights[2][n]), n

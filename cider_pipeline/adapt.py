@@ -29,6 +29,14 @@ Files (beside the workspace's other outputs)::
     OUT/adapt/log.jsonl      one JSON line per logged iteration and per validation
     OUT/records/adapt.json   settings, inputs' key, and the result (adapted or kept)
 
+Confidence calibration: the photometric loss sharpens the probability volume everywhere, also
+where it carries no signal (black background, textureless table), and fusion keeps pixels by
+confidence; unchecked, adaptation raised the share of pixels with confidence >= 0.8 on the
+temple from 29 % to 65 % and the share of near-black fused points from 8 % to 21 %.  The
+``calibration`` term, ``mean |conf - conf_start|`` against the starting network's confidence
+on the same crop (a frozen copy), keeps the confidence where it was unless depth evidence
+moves it.
+
 Batch-norm statistics stay frozen (batch size 1 on one scene would corrupt them); the
 BN affine weights and every convolution are trained.
 """
@@ -59,11 +67,13 @@ confs = {
     "fast": {"iterations": 100, "max_minutes": 4.0, "crop": (192, 160), "num_views": 3, "num_depths": 48,
              "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 20,
              "patience": 3, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
-             "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 1, "smoothness": 0.01, "sparse": 1.0},
+             "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 1, "smoothness": 0.01, "sparse": 1.0,
+             "calibration": 1.0},
     "default": {"iterations": 300, "max_minutes": 10.0, "crop": (256, 192), "num_views": 4, "num_depths": 64,
                 "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 25,
                 "patience": 4, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
-                "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 2, "smoothness": 0.01, "sparse": 1.0},
+                "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 2, "smoothness": 0.01, "sparse": 1.0,
+                "calibration": 1.0},
 }
 
 
@@ -283,7 +293,8 @@ def inputs_key(root: Path, data: AdaptData, settings: dict) -> str:
 def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: int | None = None,
          max_minutes: float | None = None, lr: float | None = None, num_depths: int | None = None,
          crop: tuple[int, int] | None = None, sparse_weight: float | None = None,
-         smoothness_weight: float | None = None, seed: int = 0, device: str = "auto",
+         smoothness_weight: float | None = None, calibration_weight: float | None = None,
+         seed: int = 0, device: str = "auto",
          overwrite: bool = False, progress: bool = True) -> dict:
     """Fine-tune the network on the workspace's photos; returns a summary dict.
 
@@ -302,7 +313,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     c = dict(confs[conf])
     for k, v in (("iterations", iterations), ("max_minutes", max_minutes), ("lr", lr),
                  ("num_depths", num_depths), ("crop", crop), ("sparse", sparse_weight),
-                 ("smoothness", smoothness_weight)):
+                 ("smoothness", smoothness_weight), ("calibration", calibration_weight)):
         if v is not None:
             c[k] = v
     c["crop"] = list(c["crop"])
@@ -330,6 +341,11 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         return {**record["result"], "skipped": True}
 
     model = model.to(dev)
+    teacher = None
+    if c["calibration"]:
+        from .model.optimize import for_inference
+
+        teacher = for_inference(copy.deepcopy(model).eval())
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
     val_samples = data.validation_samples(val_views, c["val_crops"], seed)
     it, bad, best_state = 0, 0, None
@@ -376,6 +392,12 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         z = [x.to(dev) if x is not None else None for x in b["z"]]
         loss, terms = selfsup_loss(out["depths"], b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
                                    b["t"].to(dev), w, uv, z)
+        if teacher is not None:
+            with torch.inference_mode():
+                conf0 = _forward(teacher, b, c["num_depths"], dev, all_heads=False)["confidence"]
+            calib = (out["confidence"] - conf0.clone()).abs().mean()
+            loss = loss + c["calibration"] * calib
+            terms["calibration"] = float(calib.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -305,6 +305,8 @@ ADAPT_HELP = {
 @click.option("--sparse-weight", type=float, default=None,
               help="Weight of the SfM keypoint depth term (default 1; 0 = photometric only).")
 @click.option("--smoothness-weight", type=float, default=None, help="Weight of the smoothness term (default 0.01).")
+@click.option("--calibration-weight", type=float, default=None,
+              help="Weight of the term that keeps the confidence at the starting network's (default 1).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--overwrite", is_flag=True, help="Adapt again even when the workspace's result is up to date.")
@@ -396,6 +398,8 @@ def _reconstruct(ctx, photos, out, overwrite, o):
               help="Add a self-supervised batch every this many iterations.")
 @click.option("--self-weight", type=float, default=0.1, show_default=True,
               help="Weight of the self-supervised loss against the supervised one.")
+@click.option("--self-sparse-weight", type=float, default=1.0, show_default=True,
+              help="Weight of the SfM keypoint term inside the self-supervised loss (0: photometric only).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--export", "export_path", type=click.Path(), default=None,
               help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration) to this checkpoint.")

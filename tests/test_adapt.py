@@ -226,3 +226,19 @@ def test_guard_rail_keeps_the_start_when_held_out_keypoints_get_worse(scene_ws, 
     assert r["val_after"]["photometric"] < r["val_before"]["photometric"]  # photometric alone would accept
     assert r["kept_original"] and "keypoint" in r["stopped"]
     assert not adapt.adapted_weights_path(root).exists()
+
+
+def test_calibration_term_ties_the_confidence_to_the_starting_network(scene_ws, monkeypatch):
+    # Its effect is measured on real photos (docs/BENCHMARKS.md: without it adaptation doubled the
+    # share of confident pixels on the temple); here: it is computed against a frozen copy of the
+    # start, is zero before the first step, and is off at weight 0.
+    root, _ = scene_ws
+    conf = dict(adapt.confs["fast"], log_every=1)
+    monkeypatch.setitem(adapt.confs, "fast", conf)
+    adapt.main(root, "fast", **_quick(iterations=3, calibration_weight=1.0))
+    log = [json.loads(x) for x in (root / "adapt" / "log.jsonl").read_text().splitlines()]
+    cal = [r["calibration"] for r in log if "calibration" in r]
+    assert len(cal) == 3 and cal[0] < 1e-6 and cal[-1] > cal[0]  # iteration 1 runs the start's weights
+    adapt.main(root, "fast", overwrite=True, **_quick(iterations=3, calibration_weight=0.0))
+    log = [json.loads(x) for x in (root / "adapt" / "log.jsonl").read_text().splitlines()]
+    assert not any("calibration" in r for r in log[len(cal) + 2:])

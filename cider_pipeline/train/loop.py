@@ -156,13 +156,14 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          num_scenes: int | None = None, variant: str = "cider", seed: int = 0,
          resume: bool = False, init_checkpoint=None, device: str = "auto", progress: bool = True,
          max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
-         self_weight: float = 0.1) -> dict:
+         self_weight: float = 0.1, self_sparse_weight: float = 1.0) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
     depth) to mix in: every ``self_every``-th iteration adds ``self_weight`` times the
     self-supervised loss of ``cider adapt`` (:mod:`cider_pipeline.model.selfsup`) on a crop
-    of one of their views to the supervised loss.
+    of one of their views to the supervised loss; ``self_sparse_weight`` weighs its SfM
+    keypoint term (0: photometric and smoothness only).
     """
     from tqdm import tqdm
 
@@ -183,6 +184,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     if self_supervised:
         c["self_supervised"] = [str(p) for p in self_supervised]
         c["self_every"], c["self_weight"] = int(self_every), float(self_weight)
+        c["self_sparse_weight"] = float(self_sparse_weight)
         if c["self_every"] < 1 or c["self_weight"] < 0:
             raise CiderError("--self-every must be >= 1 and --self-weight >= 0")
     run = Path(run_dir)
@@ -205,7 +207,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     if self_supervised:
         from ..adapt import AdaptData, confs as adapt_confs
 
-        ac = dict(adapt_confs["default"], crop=list(c["crop"]), num_views=c["num_views"])
+        ac = dict(adapt_confs["default"], crop=list(c["crop"]), num_views=c["num_views"],
+                  sparse=c["self_sparse_weight"])
         for p in self_supervised:
             d = AdaptData(Path(p), ac)
             if len(d.usable) == 0:

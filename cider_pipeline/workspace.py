@@ -17,6 +17,8 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       depth/NNNNNNNN_cam.txt      the camera of the depth map's own resolution
       depth/NNNNNNNN_depth.png    preview: coloured depth;  NNNNNNNN_conf.png: preview of confidence
       fused.ply                   fused, coloured point cloud with normals (binary PLY)
+      adapt/cider.pt              network weights adapted to this workspace (`cider adapt`), used by depth
+      adapt/log.jsonl             the adaptation's log (adapt/state.pt while it runs: resume)
       sfm/                        SfM intermediates: database.db, models/
       records/STAGE.json          each stage's settings and input fingerprints (resume and staleness)
 

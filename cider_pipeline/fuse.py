@@ -304,6 +304,50 @@ def _settings(conf: str, overrides: dict) -> dict:
     return settings
 
 
+def find_masks(mask_dir, names: Sequence[str]) -> dict[str, Path]:
+    """The mask file of each image name in ``mask_dir``.
+
+    Matched by the same file name, else the same stem with any image extension (``a.jpg`` ->
+    ``a.png``), else a numeric stem of the same value (DTU: ``000.png`` for ``000000.png``).
+    Names without a mask are left out; an ambiguous match is an error.
+    """
+    from .io.images import is_image_name
+
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        raise CiderError(f"{mask_dir}: mask folder does not exist")
+    files = sorted(p for p in mask_dir.iterdir() if p.is_file() and is_image_name(p.name))
+    if not files:
+        raise CiderError(f"{mask_dir}: no mask images")
+    by_name = {p.name: p for p in files}
+    by_stem: dict[str, list[Path]] = {}
+    by_number: dict[int, list[Path]] = {}
+    for p in files:
+        by_stem.setdefault(p.stem, []).append(p)
+        if p.stem.isdigit():
+            by_number.setdefault(int(p.stem), []).append(p)
+    out = {}
+    for n in names:
+        stem = Path(n).stem
+        cands = ([by_name[n]] if n in by_name else by_stem.get(stem)
+                 or (by_number.get(int(stem)) if stem.isdigit() else None) or [])
+        if len(cands) > 1:
+            raise CiderError(f"{mask_dir}: several masks match image {n} ({', '.join(p.name for p in cands)})")
+        if cands:
+            out[n] = cands[0]
+    return out
+
+
+def read_mask(path, shape: tuple[int, int]) -> np.ndarray:
+    """A mask file as bool (grey level >= 128 is kept), resized to ``shape`` (nearest)."""
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise CiderError(f"{path}: not a readable mask image")
+    if m.shape != tuple(shape):
+        m = cv2.resize(m, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return m >= 128
+
+
 def _summary_from_record(record: dict) -> dict:
     summary = dict(record["summary"])
     summary["views_histogram"] = {int(k): v for k, v in summary["views_histogram"].items()}
@@ -313,8 +357,12 @@ def _summary_from_record(record: dict) -> dict:
 def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
          max_reproj_error: float | None = None, output=None, overwrite: bool = False,
-         progress: bool = True) -> dict:
+         progress: bool = True, masks=None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
+
+    ``masks``: a folder of object masks (one image per view, see :func:`find_masks`; white =
+    object): pixels outside a view's mask are neither fused nor used as evidence (COLMAP's
+    ``StereoFusion.mask_path``).  Views without a mask are fused whole, with a warning.
 
     Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
@@ -339,7 +387,14 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     for v in missing:
         logger.warning("view %d (%s) has no depth map (or no confidence/camera); skipped", v.index, v.name)
 
+    mask_files = find_masks(masks, [v.name for v in present]) if masks is not None else {}
+    if masks is not None:
+        for v in present:
+            if v.name not in mask_files:
+                logger.warning("no mask for view %d (%s) in %s; fused without a mask", v.index, v.name, masks)
     inputs = {"pair": file_fingerprint(root / ws.PAIR)}
+    for name, mp in mask_files.items():
+        inputs[f"mask:{name}"] = file_fingerprint(mp)
     for v in present:
         p = ws.depth_paths(root, v.index)
         inputs[f"{v.index:08d}"] = [file_fingerprint(p[k]) for k in ("depth", "conf", "cam")] + [
@@ -352,7 +407,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         return {**_summary_from_record(record), "skipped": True}
 
     position = {v.index: i for i, v in enumerate(present)}
-    depths, confs_, cameras, colors, sources = [], [], [], [], []
+    depths, confs_, cameras, colors, sources, view_masks = [], [], [], [], [], []
     for v in tqdm(present, desc="fuse: load", unit="view", disable=not progress):
         p = ws.depth_paths(root, v.index)
         depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
@@ -366,6 +421,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         colors.append(colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
         srcs = [position[s] for s, _ in v.sources if s in position]
         sources.append(srcs[:settings["num_sources"]])
+        view_masks.append(read_mask(mask_files[v.name], depth.shape) if v.name in mask_files else None)
 
     with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
         result = fuse_views(depths, confs_, cameras, colors, sources,
@@ -373,6 +429,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
                             max_rel_depth_diff=settings["max_rel_depth_diff"],
                             max_reproj_error=settings["max_reproj_error"],
                             min_views=settings["min_views"], dedup=settings["dedup"],
+                            masks=view_masks if mask_files else None,
                             progress=lambda i: bar.update(1))
     if result.stats["num_points"] == 0:
         logger.warning("fusion kept no points; the PLY is empty (try a lower min_confidence or min_views)")

@@ -151,6 +151,9 @@ def fuse_options(f):
                      help="Largest relative depth difference of a consistent view (default 0.01)."),
         click.option("--max-reproj-error", type=float, default=None,
                      help="Largest reprojection error in pixels of the depth map (default 1)."),
+        click.option("--masks", type=click.Path(), default=None,
+                     help="Folder of object masks, one image per photo (same name or stem; white = keep): "
+                          "pixels outside are not fused."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -180,7 +183,7 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     output=output, overwrite=overwrite)
+                     output=output, overwrite=overwrite, masks=o.get("masks"))
 
 
 def _report_sfm(s):

@@ -367,3 +367,30 @@ def test_colors_follow_a_scaled_and_cropped_depth_camera():
     assert crop.shape == (16, 20, 3)
     assert np.allclose(crop[..., 0], (4 * np.arange(20) + 13)[None, :], atol=1)
     assert np.allclose(crop[..., 1], (4 * np.arange(16) + 9)[:, None], atol=1)
+
+
+def test_main_with_object_masks(tmp_path, caplog):
+    root = tmp_path / "ws"
+    cams = make_workspace(root)
+    full = fuse.main(root, progress=False)
+    mdir = tmp_path / "masks"
+    mdir.mkdir()
+    for i, cam in enumerate(cams[:-1]):  # DTU-style names (000.png for 00000000.png); the last view has none
+        big = cam.scaled(2.0)
+        d_big, X_big = sphere_hits(big)
+        write_image(mdir / f"{i:03d}.png", np.repeat(((d_big > 0) & (X_big[..., 2] > 0.1))[..., None] * 255,
+                                                      3, -1).astype(np.uint8))
+    with caplog.at_level(logging.WARNING, logger="cider_pipeline.fuse"):
+        s = fuse.main(root, progress=False, masks=mdir)
+    assert "no mask for view 7" in caplog.text
+    pts, _, _ = read_ply(root / "fused.ply")
+    assert 0 < s["num_points"] < full["num_points"]
+    # only the last view (no mask) can add points below z = 0.1; masked pixels are no evidence either
+    below = pts[:, 2] < 0.05
+    assert below.mean() < 0.1
+    assert fuse.main(root, progress=False, masks=mdir)["skipped"] is True
+    write_image(mdir / "000.png", np.zeros((96, 128, 3), np.uint8))  # a changed mask: fused again
+    assert fuse.main(root, progress=False, masks=mdir)["skipped"] is False
+    assert set(fuse.find_masks(mdir, ["00000001.png", "x.png"])) == {"00000001.png"}
+    with pytest.raises(CiderError, match="does not exist"):
+        fuse.main(root, progress=False, masks=tmp_path / "nope")

@@ -242,3 +242,26 @@ def test_calibration_term_ties_the_confidence_to_the_starting_network(scene_ws, 
     adapt.main(root, "fast", overwrite=True, **_quick(iterations=3, calibration_weight=0.0))
     log = [json.loads(x) for x in (root / "adapt" / "log.jsonl").read_text().splitlines()]
     assert not any("calibration" in r for r in log[len(cal) + 2:])
+
+
+def test_reconstruct_adapt_runs_adapt_between_sfm_and_depth(tmp_path, monkeypatch):
+    from cli.main import cli
+    from cider_pipeline import fuse, sfm
+
+    calls = []
+    monkeypatch.setattr(sfm, "main", lambda *a, **k: calls.append("sfm") or {"images": 3, "registered": 3})
+    monkeypatch.setattr(adapt, "main", lambda out, preset, **k: calls.append(("adapt", preset)) or {
+        "iterations": 1, "seconds": 0.0, "stopped": "iterations", "val_before": {"photometric": 0.2},
+        "val_after": {"photometric": 0.1}, "val_views": 1, "kept_original": False, "output": "x"})
+    monkeypatch.setattr(depth_stage, "main", lambda *a, **k: calls.append("depth") or {
+        "computed": 3, "skipped": 0, "method": "cider", "device": "cpu", "num_depths": 8, "num_views": 3,
+        "max_size": 64, "weights": "adapted"})
+    monkeypatch.setattr(fuse, "main", lambda *a, **k: calls.append("fuse") or {"num_points": 1, "output": "p"})
+    r = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "p"), str(tmp_path / "o"), "--adapt",
+                                 "--adapt-preset", "fast"])
+    assert r.exit_code == 0, r.output
+    assert calls == ["sfm", ("adapt", "fast"), "depth", "fuse"]
+    assert "adapted weights written" in r.output and "adapt" in r.output.splitlines()[-1]
+    calls.clear()
+    r = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "p"), str(tmp_path / "o")])
+    assert r.exit_code == 0 and calls == ["sfm", "depth", "fuse"]

@@ -51,6 +51,8 @@ STAGE = "sfm"
 MATCHERS = ("exhaustive", "sequential", "spatial")
 MAPPERS = ("incremental", "global")
 MIN_REGISTERED = 3
+MIN_IMAGE_SIDE = 64  # photos whose longer side is smaller are skipped
+MAX_IMAGE_SIDE = 8000  # larger photos are shrunk to this for SfM (and so for the workspace)
 
 confs = {
     "fast": {
@@ -95,32 +97,124 @@ def resolve_conf(conf, matcher: str | None = None, max_image_size: int | None = 
 
 
 def list_images(image_dir) -> tuple[list[str], list[dict]]:
-    """Readable images at the top level of ``image_dir`` (sorted) and the unreadable ones.
+    """Readable images at the top level of ``image_dir`` (sorted) and the skipped ones.
 
-    Unreadable files are skipped with a warning as long as at least 3 images remain.
+    Skipped with a warning (``{'name', 'reason'}``), as long as at least 3 images remain:
+    files that cannot be decoded (corrupt, truncated, empty), broken symbolic links, images
+    smaller than :data:`MIN_IMAGE_SIDE` pixels on their longer side, and a second file whose name
+    differs from an earlier one only in case or extension (``IMG_1.JPG`` beside ``img_1.jpg``
+    or ``img_1.png``: the same photo twice, or names that collide on case-insensitive disks).
+    Subfolders are ignored with a warning; symbolic links to images are followed.
     """
+    from .workspace import image_size
+
     d = Path(image_dir)
     if not d.exists():
         raise CiderError(f"{d}: image folder does not exist")
     if not d.is_dir():
         raise CiderError(f"{d}: not a folder (pass the folder that holds the photos)")
-    names = sorted(p.name for p in d.iterdir() if p.is_file() and is_image_name(p.name))
-    if not names:
+    entries = sorted(d.iterdir(), key=lambda q: q.name)
+    subdirs = [q.name for q in entries if q.is_dir()]
+    candidates = [q.name for q in entries if is_image_name(q.name) and not q.is_dir()]
+    if not candidates:
         exts = " ".join(sorted(IMAGE_EXTENSIONS))
-        raise CiderError(f"{d}: no images in this folder (looked for {exts} at its top level)")
+        nested = [s for s in subdirs if any(is_image_name(f.name) for f in (d / s).iterdir())]
+        hint = (f"; the photos seem to be in subfolders ({', '.join(nested[:3])}): pass one of them"
+                if nested else "")
+        raise CiderError(f"{d}: no images in this folder (looked for {exts} at its top level){hint}")
+    for s in subdirs:
+        logger.warning("ignoring the subfolder %s (cider reads the photos at the top level of %s only)",
+                       d / s, d)
     good, bad = [], []
-    for name in names:
+    seen: dict[str, str] = {}
+    for name in candidates:
+        path = d / name
+        if not path.exists():
+            bad.append({"name": name, "reason": f"{path}: broken symbolic link"})
+            continue
         try:
-            read_image(d / name)
-            good.append(name)
+            w, h = image_size(path)
         except CiderError as e:
             bad.append({"name": name, "reason": str(e)})
+            continue
+        if max(w, h) < MIN_IMAGE_SIDE:
+            bad.append({"name": name, "reason": f"{path}: too small ({w}x{h}); SfM and depth need "
+                                                f"at least {MIN_IMAGE_SIDE} pixels on the longer side"})
+            continue
+        key = Path(name).stem.casefold()
+        if key in seen:
+            bad.append({"name": name, "reason": f"{path}: same name as {seen[key]} but for case or "
+                                                "extension (the same photo twice?); rename it to keep both"})
+            continue
+        seen[key] = name
+        good.append(name)
     if len(good) < MIN_REGISTERED:
-        raise CiderError(f"{d}: only {len(good)} readable image(s) of {len(names)}; structure from "
+        raise CiderError(f"{d}: only {len(good)} usable image(s) of {len(candidates)}; structure from "
                          f"motion needs at least {MIN_REGISTERED} overlapping photos")
     for b in bad:
         logger.warning("skipping %s", b["reason"])
     return good, bad
+
+
+def prepare_photos(image_dir, dest, names, max_side: int | None = MAX_IMAGE_SIDE) -> dict[str, str]:
+    """The photos as COLMAP must see them: ``dest/NAME`` for each of ``names``, same names.
+
+    COLMAP's image reader ignores EXIF orientation and may convert CMYK, 16-bit, palette or
+    grayscale files differently from :func:`~cider_pipeline.io.images.read_image`, which the
+    depth and fusion stages use.  A photo that every reader decodes alike (see
+    :func:`~cider_pipeline.io.images.needs_normalising`) is linked (or copied where links are
+    not possible); any other is written as the upright 8-bit RGB image ``read_image`` gives,
+    so SfM, depth and colours see the same pixels.  With ``max_side``, larger photos are
+    shrunk to it (the workspace is then at that size).  Returns ``{name: why it was rewritten}``.
+    """
+    import cv2
+
+    from .io.images import needs_normalising, write_normalised
+    from .workspace import image_size
+
+    src, dest = Path(image_dir), Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    rewritten = {}
+    for name in names:
+        path = src / name
+        w, h = image_size(path)
+        why = needs_normalising(path)
+        scale = 1.0
+        if max_side is not None and max(w, h) > max_side:
+            scale = max_side / max(w, h)
+            why = ", ".join(filter(None, [why, f"{w}x{h} is larger than {max_side} pixels"]))
+        if why is None:
+            try:
+                os.symlink(path.resolve(), dest / name)
+            except OSError:
+                shutil.copy2(path, dest / name)
+            continue
+        img = read_image(path)
+        if scale < 1.0:
+            size = (max(1, round(w * scale)), max(1, round(h * scale)))
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+            logger.warning("sfm: %s is %dx%d; shrunk to %dx%d (at most %d pixels a side)",
+                           path, w, h, size[0], size[1], max_side)
+        write_normalised(dest / name, img)
+        rewritten[name] = why
+    if rewritten:
+        logger.info("sfm: %d photo(s) rewritten upright as 8-bit RGB for COLMAP: %s", len(rewritten),
+                    ", ".join(f"{k} ({v})" for k, v in list(rewritten.items())[:5])
+                    + (" ..." if len(rewritten) > 5 else ""))
+    return rewritten
+
+
+def check_single_camera(image_dir, names) -> None:
+    """``--single-camera`` needs photos of one size: a clear error naming two that differ."""
+    from .workspace import image_size
+
+    sizes = {}
+    for name in names:
+        sizes.setdefault(image_size(Path(image_dir) / name), name)
+    if len(sizes) > 1:
+        (s1, n1), (s2, n2) = list(sizes.items())[:2]
+        raise CiderError(f"{Path(image_dir) / n2}: is {s2[0]}x{s2[1]} but {n1} is {s1[0]}x{s1[1]}; "
+                         "--single-camera needs photos of one size (drop the flag for mixed sizes)")
 
 
 @contextlib.contextmanager
@@ -590,21 +684,25 @@ def _fixed_state(rec) -> dict:
 
 
 def triangulate_known(run_dir: Path, image_dir: Path, known: dict[str, Camera], cfg: dict,
-                      num_threads: int, times: dict) -> tuple:
+                      num_threads: int, times: dict, colmap_dir: Path | None = None) -> tuple:
     """Features, matches and triangulation with the poses and intrinsics of ``known`` held fixed.
 
     Writes ``run_dir/database.db`` and the triangulated model ``run_dir/models/0``.  Returns
     ``(SparseModel with the known cameras, pycolmap.Reconstruction, images COLMAP could not
-    read)``; ``times`` gets ``extract``, ``match`` and ``triangulate``.
+    read)``; ``times`` gets ``extract``, ``match`` and ``triangulate``.  COLMAP reads the images
+    from ``colmap_dir`` (default ``image_dir``; see :func:`prepare_photos`), messages name
+    those of ``image_dir``.
     """
     import pycolmap
+
+    colmap_dir = Path(image_dir if colmap_dir is None else colmap_dir)
 
     database = run_dir / "database.db"
     names = sorted(known)
     logger.info("sfm: extracting features from %d images with known cameras", len(names))
     t = time.perf_counter()
     try:
-        _extract(database, image_dir, names, cfg["features"], "PINHOLE", False, num_threads,
+        _extract(database, colmap_dir, names, cfg["features"], "PINHOLE", False, num_threads,
                  camera_mode=pycolmap.CameraMode.PER_IMAGE)
     except Exception as e:
         raise _pycolmap_error(f"{image_dir}: feature extraction", e) from None
@@ -641,7 +739,7 @@ def triangulate_known(run_dir: Path, image_dir: Path, known: dict[str, Camera], 
     model_dir = run_dir / "models" / "0"
     model_dir.mkdir(parents=True, exist_ok=True)
     try:
-        rec = pycolmap.triangulate_points(rec, database, image_dir, model_dir, clear_points=True,
+        rec = pycolmap.triangulate_points(rec, database, colmap_dir, model_dir, clear_points=True,
                                           options=options, refine_intrinsics=False)
     except Exception as e:
         raise _pycolmap_error(f"{image_dir}: triangulation with known cameras", e) from None
@@ -790,21 +888,27 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                 times["undistort"] = time.perf_counter() - t
                 move = False
             elif cameras is not None:
+                photos = run_dir / "photos"
+                prepare_photos(image_dir, photos, names, max_side=None)  # sizes fixed by the cameras
                 model, tri_rec, unreadable = triangulate_known(run_dir, image_dir, known, cfg,
-                                                               num_threads, times)
+                                                               num_threads, times, colmap_dir=photos)
                 skipped_images += unreadable
                 model_stats = _model_stats(0, tri_rec)
                 unregistered = no_camera
-                paths = [image_dir / s for s in model.names]
+                paths = [photos / s for s in model.names]
                 logger.info("sfm: %d points triangulated (mean reprojection error %.2f px)",
                             model_stats["points"], model_stats["mean_reprojection_error"])
                 move = False
             else:
                 database = run_dir / "database.db"
+                photos = run_dir / "photos"  # what COLMAP reads: upright 8-bit RGB, same names
+                if single_camera:
+                    check_single_camera(image_dir, names)
+                prepare_photos(image_dir, photos, names)
                 logger.info("sfm: extracting features from %d images", len(names))
                 t = time.perf_counter()
                 try:
-                    _extract(database, image_dir, names, cfg["features"], camera_model,
+                    _extract(database, photos, names, cfg["features"], camera_model,
                              single_camera, num_threads)
                 except Exception as e:
                     raise _pycolmap_error(f"{image_dir}: feature extraction", e) from None
@@ -830,7 +934,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                 logger.info("sfm: %s mapping", mapper)
                 t = time.perf_counter()
                 try:
-                    recs = _map(database, image_dir, run_dir / "models", mapper, cfg["mapping"],
+                    recs = _map(database, photos, run_dir / "models", mapper, cfg["mapping"],
                                 num_threads, len(in_db), progress)
                 except Exception as e:
                     raise _pycolmap_error(f"{image_dir}: {mapper} mapping", e) from None
@@ -858,7 +962,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                 if not (best_dir / "images.bin").is_file():
                     best_dir.mkdir(parents=True, exist_ok=True)
                     best_rec.write(str(best_dir))
-                model, paths = _undistort(best_dir, image_dir, run_dir / "undistorted", num_threads)
+                model, paths = _undistort(best_dir, photos, run_dir / "undistorted", num_threads)
                 times["undistort"] = time.perf_counter() - t
                 move = True
 

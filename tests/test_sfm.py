@@ -71,10 +71,10 @@ def test_two_images_are_too_few(tmp_path):
     d.mkdir()
     noise_image(d / "a.png", seed=1)
     noise_image(d / "b.jpg", seed=2)
-    with pytest.raises(CiderError, match=r"photos: only 2 readable image\(s\) of 2.*at least 3"):
+    with pytest.raises(CiderError, match=r"photos: only 2 usable image\(s\) of 2.*at least 3"):
         sfm.main(d, tmp_path / "out")
     (d / "c.png").write_bytes(b"not a png at all")  # unreadable: still 2
-    with pytest.raises(CiderError, match=r"only 2 readable image\(s\) of 3"):
+    with pytest.raises(CiderError, match=r"only 2 usable image\(s\) of 3"):
         sfm.main(d, tmp_path / "out")
 
 

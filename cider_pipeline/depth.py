@@ -236,6 +236,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     if c["max_size"] < 32:
         raise CiderError("--max-size must be at least 32")
     root = Path(workspace_dir)
+    deterministic_torch()
     views = ws.load_views(root, c["num_depths"])
     by_index = {v.index: v for v in views}
     dev = pick_device(device)
@@ -292,11 +293,13 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         except (RuntimeError, MemoryError) as e:
             if "memory" in str(e).lower() or isinstance(e, MemoryError):
                 raise CiderError(f"out of memory on view {v.index} at max size {c['max_size']}: "
-                                 "lower --max-size or --num-depths") from None
+                                 "lower --max-size (or --num-depths), or cap it with --max-memory") from None
             raise
         cam = depth_camera(inp.ref_camera, offset)
         depth = depth[: cam.height, : cam.width]
         confmap = confmap[: cam.height, : cam.width]
+        if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
+            ws.write_record(root, "depth", {"settings": settings, "views": done})
         write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range)
         done[str(v.index)] = key
         ws.write_record(root, "depth", {"settings": settings, "views": done})
@@ -310,3 +313,18 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         "no_sources": no_sources, "random_weights": bool(meta.get("random")),
         "method": method, "device": str(dev), "seconds": time.time() - t0, **c,
     }
+
+
+def deterministic_torch() -> None:
+    """Ask torch for deterministic kernels (a warning, not an error, where an op has none).
+
+    On the CPU the same inputs, settings and thread count give byte-identical maps; a
+    different thread count may change the network's last bits (see docs/RELIABILITY.md).
+    On CUDA, cuBLAS needs ``CUBLAS_WORKSPACE_CONFIG`` before it starts; it is set here
+    unless the user set it.
+    """
+    import os
+
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.backends.cudnn.benchmark = False

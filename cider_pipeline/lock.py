@@ -260,7 +260,9 @@ def workspace_lock(out_dir, *, create: bool = True, command: str | None = None):
     recorded in the lock file (default: this process's command line).
 
     Raises CiderError when another live run holds the lock, or when ``out_dir`` cannot be
-    written.  A lock whose run is gone is taken over, with a warning.
+    written.  A lock whose run is gone is taken over, with a warning.  Once the lock is held,
+    the temporary files a killed run left are removed
+    (:func:`cider_pipeline.workspace.remove_leftovers`).
     """
     out = Path(out_dir)
     if not out.is_dir():
@@ -276,6 +278,9 @@ def workspace_lock(out_dir, *, create: bool = True, command: str | None = None):
     fd = _acquire(out, command)
     pid = os.getpid()
     try:
+        from .workspace import remove_leftovers
+
+        remove_leftovers(out)  # what a killed run left: nobody else writes here now
         yield lock_path(out)
     finally:
         _release(fd, lock_path(out), pid)

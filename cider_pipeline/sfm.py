@@ -43,7 +43,7 @@ from .io import mvsnet
 from .io.images import IMAGE_EXTENSIONS, is_image_name, read_image
 from .utils import CiderError, file_fingerprint, settings_hash
 from .views import depth_range, view_depths, view_selection
-from .workspace import CAMS, IMAGES, NAMES, PAIR, SFM, SPARSE, read_record, write_record
+from .workspace import CAMS, IMAGES, NAMES, PAIR, SFM, SPARSE, read_record, record_path, write_record
 
 logger = logging.getLogger("cider")
 
@@ -357,6 +357,9 @@ def write_workspace_from_cameras(out_dir, image_paths, cameras: list[Camera], po
                              ranges[i][0], ranges[i][1], num_depths)
         mvsnet.write_pair(staging / PAIR, pairs)
         (staging / NAMES).write_text("".join(f"{s}\n" for s in names))
+        # the outputs are swapped one by one: without its record, a workspace interrupted
+        # half-way is never taken for an up-to-date one (the next run redoes SfM)
+        record_path(out, STAGE).unlink(missing_ok=True)
         replace_outputs(staging, out, [IMAGES, SPARSE, CAMS, PAIR, NAMES])
     finally:
         shutil.rmtree(staging, ignore_errors=True)

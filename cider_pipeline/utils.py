@@ -25,20 +25,27 @@ def atomic_path(path, suffix: str | None = None):
 
     A crash or an exception leaves ``path`` as it was (no half-written file is ever taken
     for a finished one).  ``suffix`` defaults to the target's own suffix so that writers
-    that pick a format from the extension (OpenCV, open3d) still work.
+    that pick a format from the extension (OpenCV, open3d) still work.  An OSError while
+    writing (a full disk, a read-only folder) names ``path``, not the temporary file, whose
+    name ``.STEM.XXXXXXXX.tmpSUFFIX`` a later run recognises as a leftover of a killed one
+    (:func:`cider_pipeline.workspace.remove_leftovers`).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results get the usual permissions
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results get the usual permissions
         yield Path(tmp)
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+    except BaseException as e:
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno is not None and (tmp is None or e.filename in (None, tmp)):
+            raise OSError(e.errno, e.strerror, str(path)) from e
         raise
 
 

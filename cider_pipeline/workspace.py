@@ -27,6 +27,10 @@ DTU) is read the same way: without ``image_names.txt``, view N is the N-th image
 from __future__ import annotations
 
 import functools
+import logging
+import os
+import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,6 +131,48 @@ def load_views(root, num_depths: int = mvsnet.DEFAULT_NUM_DEPTHS) -> list[View]:
     for v in views:
         v.sources = [(s, sc) for s, sc in v.sources if s in known]
     return views
+
+
+logger = logging.getLogger("cider")
+
+# a temporary file of utils.atomic_path: .STEM.XXXXXXXX.tmpSUFFIX (mkstemp's 8 random characters)
+_TEMP_FILE = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp")
+_TEMP_DIRS = {".": (".staging-", ".old-"), SFM: (".run-", ".old-")}  # folder: prefixes of temporary folders
+_WORKSPACE_FILES = {"fused", "pair", "image_names"}  # stems of the files at the top of a workspace
+_WORKSPACE_DIRS = (DEPTH, CAMS, RECORDS, STEREO, SPARSE, SFM)
+
+
+def remove_leftovers(root) -> list[Path]:
+    """Delete what a run killed without a chance to clean up (``kill -9``, a power cut) left.
+
+    Call it only while holding the workspace lock (:func:`cider_pipeline.lock.workspace_lock`
+    does), so no other run is writing.  Removed: temporary files of atomic writes in the
+    workspace's folders (at the top only those of its own files) and the staging folders of
+    SfM.  Finished files are never touched: an interrupted write never reaches its final name.
+    Returns what was removed.
+    """
+    root = Path(root)
+    removed: list[Path] = []
+    for d in [root] + [root / s for s in _WORKSPACE_DIRS]:
+        if not d.is_dir():
+            continue
+        walk = [(d, [], [f.name for f in d.iterdir() if f.is_file()])] if d == root else os.walk(d)
+        for folder, _, files in walk:
+            for f in files:
+                m = _TEMP_FILE.match(f)
+                if m and (d != root or f[1:].split(".")[0] in _WORKSPACE_FILES):
+                    Path(folder, f).unlink(missing_ok=True)
+                    removed.append(Path(folder, f))
+    for sub, prefixes in _TEMP_DIRS.items():
+        d = root / sub
+        if d.is_dir():
+            for f in d.iterdir():
+                if f.is_dir() and not f.is_symlink() and f.name.startswith(prefixes):
+                    shutil.rmtree(f, ignore_errors=True)
+                    removed.append(f)
+    if removed:
+        logger.info("removed %d leftover temporary file(s) of an interrupted run in %s", len(removed), root)
+    return removed
 
 
 def record_path(root, stage: str) -> Path:

@@ -8,6 +8,7 @@ The commands that write a workspace (sfm, depth, fuse, reconstruct) hold its loc
 """
 from __future__ import annotations
 
+import errno
 import functools
 import logging
 import signal
@@ -53,6 +54,15 @@ def install_sigterm_handler() -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
 
 
+_OS_HINTS = {
+    errno.ENOSPC: "; free some space and rerun the same command (finished results are kept)",
+    errno.EDQUOT: "; free some space and rerun the same command (finished results are kept)",
+    errno.EROFS: "; write the results to a writable folder (earlier results are kept)",
+    errno.EACCES: "; write the results to a folder you may write to (earlier results are kept)",
+    errno.EPERM: "; write the results to a folder you may write to (earlier results are kept)",
+}
+
+
 def handle_errors(fn):
     """Turn expected failures into one line on stderr and a non-zero exit code."""
     @functools.wraps(fn)
@@ -64,10 +74,10 @@ def handle_errors(fn):
         except KeyboardInterrupt:
             _fail("interrupted; finished work is kept: rerun the same command to resume", 130)
         except MemoryError:
-            _fail("out of memory: lower --max-size or --num-depths")
+            _fail("out of memory: lower --max-size (or --num-depths), or cap it with --max-memory")
         except OSError as e:
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
-            _fail(f"{where}{e.strerror or e}")
+            _fail(f"{where}{e.strerror or e}{_OS_HINTS.get(e.errno, '')}")
     return wrapper
 
 

@@ -17,7 +17,6 @@ from click.testing import CliRunner
 from cli.main import cli
 from cider_pipeline import sfm, workspace
 from cider_pipeline.io.images import needs_normalising, read_image, write_image
-from cider_pipeline.utils import CiderError
 
 from conftest import EXAMPLE
 

@@ -1,0 +1,411 @@
+"""The catalogue of faults (docs/RELIABILITY.md): interrupts, kills, a full disk, a read-only
+folder, out of memory, changed inputs, and determinism.
+
+The kill tests start a real ``cider depth`` in a subprocess, signal it once its first depth
+map is on disk, resume it and compare every file of the workspace with an uninterrupted run.
+"""
+import errno
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli.main import cli
+from cider_pipeline import depth, sfm, workspace
+from cider_pipeline.io import mvsnet
+from cider_pipeline.io.images import write_image
+from cider_pipeline.lock import LOCK_NAME
+
+from conftest import ring_cameras
+
+REPO = Path(__file__).resolve().parents[1]
+# planesweep: bit-identical whatever the thread count (the network's last bits depend on it)
+DEPTH_ARGS = ["--method", "planesweep", "--max-size", 400, "--num-depths", 64, "--num-views", 3]
+
+
+def make_workspace(ws, width=400, height=300, n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    cams = ring_cameras(n, width=width, height=height, f=300.0 * width / 320)
+    src = ws.parent / (ws.name + "-photos")
+    src.mkdir(parents=True)
+    paths = []
+    for c in cams:
+        p = src / c.name
+        write_image(p, rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8))
+        paths.append(p)
+    d = rng.normal(size=(400, 3))
+    pts = d / np.linalg.norm(d, axis=1, keepdims=True)
+    vis = []
+    for c in cams:
+        uv, z = c.project(pts)
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+        ok &= (pts @ (c.center / np.linalg.norm(c.center))) > 0
+        vis.append(np.nonzero(ok)[0])
+    sfm.write_workspace_from_cameras(ws, paths, cams, pts, vis)
+    return ws
+
+
+def snapshot(root):
+    """Every file of a workspace (but its lock) with the hash of its bytes."""
+    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+            for p in sorted(Path(root).rglob("*")) if p.is_file() and p.name != LOCK_NAME}
+
+
+def temporary_files(root):
+    return [p for p in Path(root).rglob(".*") if ".tmp" in p.name or p.name.startswith((".staging-", ".run-"))]
+
+
+def run(*args):
+    r = CliRunner().invoke(cli, [str(a) for a in args])
+    return r.exit_code, r.output
+
+
+def one_line_error(out):
+    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in out, out
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted `cider depth` run: the workspace before and after it."""
+    base = tmp_path_factory.mktemp("reference")
+    ws = make_workspace(base / "ws")
+    before = base / "before"
+    shutil.copytree(ws, before)
+    code, out = run("depth", ws, *DEPTH_ARGS)
+    assert code == 0, out
+    return before, snapshot(ws)
+
+
+def copy_of(before, tmp_path):
+    ws = tmp_path / "ws"
+    shutil.copytree(before, ws)
+    return ws
+
+
+# --- interrupts and kills -------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig, code", [
+    (signal.SIGINT, 130),
+    pytest.param(signal.SIGTERM, 130, marks=pytest.mark.slow),  # the same path as Ctrl-C (test_lock)
+    pytest.param(signal.SIGKILL, -signal.SIGKILL, marks=pytest.mark.slow),  # leftovers: fast test below
+])
+def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, code):
+    before, expected = reference
+    ws = copy_of(before, tmp_path)
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.Popen([sys.executable, "-m", "cli.main", "depth", str(ws), *map(str, DEPTH_ARGS)],
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        while not list((ws / "depth").glob("*_depth.pfm")) and p.poll() is None and time.time() < deadline:
+            time.sleep(0.005)
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == code, err
+    done = list((ws / "depth").glob("*_depth.pfm"))
+    assert 1 <= len(done) < 6, "the signal came after the stage had finished: make the views slower"
+    if sig != signal.SIGKILL:
+        assert "interrupted; finished work is kept" in err and "Traceback" not in err
+        assert temporary_files(ws) == [] and not (ws / LOCK_NAME).exists()
+    # the next run resumes (the finished views are not computed again) ...
+    code2, out = run("depth", ws, *DEPTH_ARGS)
+    assert code2 == 0, out
+    assert f"{6 - len(done)} views computed, {len(done)} up to date" in out
+    # ... to the very files of an uninterrupted run, with nothing left over
+    assert snapshot(ws) == expected
+    assert temporary_files(ws) == []
+
+
+def test_leftovers_of_a_killed_run_are_removed_at_start(tiny_workspace):
+    ws = tiny_workspace
+    (ws / "depth").mkdir()
+    junk = [ws / "depth" / ".00000000_depth.k3j_9xq2.tmp.pfm", ws / "stereo" / "depth_maps" / ".a.bin.abcdefgh.tmp.bin",
+            ws / ".fused.zzzzzzzz.tmp.ply", ws / "records" / ".depth.q1w2e3r4.tmp.json"]
+    for j in junk:
+        j.parent.mkdir(parents=True, exist_ok=True)
+        j.write_bytes(b"half")
+    (ws / ".staging-x1y2z3").mkdir()
+    (ws / ".staging-x1y2z3" / "pair.txt").write_text("half")
+    (ws / "sfm").mkdir(exist_ok=True)
+    (ws / "sfm" / ".run-abc").mkdir()
+    keep = ws / ".notes.abcdefgh.tmp.txt"  # not a workspace file: not ours to delete
+    keep.write_text("mine")
+    code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
+    assert code == 0, out
+    assert not any(j.exists() for j in junk)
+    assert not (ws / ".staging-x1y2z3").exists() and not (ws / "sfm" / ".run-abc").exists()
+    assert keep.read_text() == "mine"
+
+
+def test_interrupted_fuse_keeps_the_previous_cloud_and_resumes(tiny_workspace, monkeypatch):
+    from cider_pipeline import fuse
+
+    ws = tiny_workspace
+    assert run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)[0] == 0
+    fuse_args = ["fuse", ws, "--min-confidence", 0.0, "--min-views", 2]
+    assert run(*fuse_args)[0] == 0
+    first = (ws / "fused.ply").read_bytes()
+    real = fuse.write_ply
+
+    def interrupted(path, *a, **k):  # Ctrl-C in the middle of writing the PLY
+        from cider_pipeline.utils import atomic_path
+
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(first[: len(first) // 2])
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(fuse, "write_ply", interrupted)
+    code, out = run(*fuse_args, "--max-reproj-error", 2.0)
+    assert code == 130 and "interrupted; finished work is kept" in out
+    assert (ws / "fused.ply").read_bytes() == first and temporary_files(ws) == []
+    monkeypatch.setattr(fuse, "write_ply", real)
+    code, out = run(*fuse_args, "--max-reproj-error", 2.0)
+    assert code == 0, out
+    resumed = (ws / "fused.ply").read_bytes()
+    assert run(*fuse_args, "--max-reproj-error", 2.0, "--overwrite")[0] == 0
+    assert (ws / "fused.ply").read_bytes() == resumed  # the same as an uninterrupted run
+
+
+def test_interrupted_sfm_keeps_the_previous_workspace_and_redoes(tmp_path, monkeypatch):
+    from test_sfm import ring_scene, write_pinhole_model
+
+    cams, points, vis = ring_scene()
+    write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams, points, vis)
+    out = tmp_path / "ws"
+    args = ["sfm", tmp_path / "photos", out, "--from-colmap", tmp_path / "model"]
+    assert run(*args)[0] == 0
+    first = snapshot(out)
+    real = sfm.replace_outputs
+
+    def interrupted(staging, dest, entries):  # Ctrl-C after the first output was swapped
+        if Path(dest) == out:
+            real(staging, dest, entries[:1])
+            raise KeyboardInterrupt
+        real(staging, dest, entries)
+
+    monkeypatch.setattr(sfm, "replace_outputs", interrupted)
+    code, text = run(*args, "--overwrite")
+    assert code == 130 and "interrupted" in text
+    assert not workspace.record_path(out, "sfm").exists()  # a half-swapped workspace is not up to date
+    assert temporary_files(out) == []
+    monkeypatch.setattr(sfm, "replace_outputs", real)
+    code, text = run(*args)
+    assert code == 0 and "up to date" not in text, text
+    now = snapshot(out)
+    assert now.pop("records/sfm.json") and first.pop("records/sfm.json")  # (its timings differ)
+    assert now == first
+
+
+@pytest.mark.slow
+def test_real_sfm_interrupted_by_sigint_resumes(tmp_path):
+    from conftest import EXAMPLE
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i in range(6, 12):
+        shutil.copy(EXAMPLE / f"templeSR{i:04d}.png", photos)
+    args = ["sfm", str(photos), None, "--sfm-preset", "fast", "--max-image-size", "640", "--num-threads", "1"]
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "cli.main"] + [str(out) if a is None else a for a in args],
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    while not list((out / "sfm").glob(".run-*/database.db")) and p.poll() is None:
+        time.sleep(0.01)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert temporary_files(out) == [] and not (out / "sparse").exists()
+    code, text = run(*[out if a is None else a for a in args])
+    assert code == 0 and "6 of 6 images registered" in text, text
+
+
+# --- disk full, read-only folder, out of memory ----------------------------------------------
+
+def test_disk_full_mid_run_names_the_file_and_keeps_earlier_outputs(tiny_workspace, monkeypatch):
+    ws = tiny_workspace
+    args = ["depth", ws, "--method", "planesweep", "--max-size", 64, "--num-views", 3]
+    assert run(*args, "--num-depths", 8)[0] == 0
+    first = snapshot(ws)
+    real = depth.write_pfm
+    calls = []
+
+    def full_disk(path, data):  # the third map written (view 1's confidence) hits a full disk
+        calls.append(path)
+        if len(calls) < 3:
+            return real(path, data)
+        from cider_pipeline.utils import atomic_path
+
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(b"Pf\n8 4\n-1\n")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
+
+    monkeypatch.setattr(depth, "write_pfm", full_disk)
+    code, out = run(*args, "--num-depths", 12)
+    assert code == 1
+    line = one_line_error(out)
+    assert f"{ws / 'depth' / '00000001_conf.pfm'}: No space left on device; free some space" in line
+    now = snapshot(ws)
+    assert temporary_files(ws) == [] and not (ws / LOCK_NAME).exists()
+    # view 0 was redone; the maps of view 1 (whose write failed) and all of views 2-5 are the
+    # earlier run's, and view 1 is no longer recorded as done (its previews were replaced)
+    for k, h in first.items():
+        if k.startswith(("depth/00000001_depth.pfm", "depth/00000001_conf.pfm")) or \
+                any(k.startswith(f"depth/0000000{i}") for i in range(2, 6)):
+            assert now[k] == h, k
+    assert "1" not in workspace.read_record(ws, "depth")["views"]
+    monkeypatch.setattr(depth, "write_pfm", real)
+    code, out = run(*args, "--num-depths", 12)
+    assert code == 0 and "5 views computed, 1 up to date" in out, out
+
+
+def test_read_only_output_folder_even_as_root(tiny_workspace, tmp_path, monkeypatch):
+    """chmod cannot make a folder read-only for root (CI runs as root): the file system's
+    answer, EROFS, is injected where the writes begin instead."""
+    import tempfile
+
+    ws = tiny_workspace
+    before = snapshot(ws)
+    real_open = os.open
+
+    def ro_open(path, flags, *a, **k):
+        if str(path).startswith(str(ws)) and flags & os.O_CREAT:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_open(path, flags, *a, **k)
+
+    monkeypatch.setattr(os, "open", ro_open)  # the lock file is the first file a run creates
+    code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
+    assert code == 1
+    assert f"cannot write to {ws} (Read-only file system)" in one_line_error(out)
+    monkeypatch.setattr(os, "open", real_open)
+    assert snapshot(ws) == before
+
+    real_mkstemp = tempfile.mkstemp  # the folder turns read-only after the lock was taken
+
+    def ro_mkstemp(*a, dir=None, **k):
+        if dir is not None and str(dir).startswith(str(ws / "depth")):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(Path(dir) / "x"))
+        return real_mkstemp(*a, dir=dir, **k)
+
+    monkeypatch.setattr(tempfile, "mkstemp", ro_mkstemp)
+    code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
+    assert code == 1
+    line = one_line_error(out)
+    assert "depth/00000000_depth.png: Read-only file system; write the results to a writable folder" in line
+    assert snapshot(ws) == before and temporary_files(ws) == []
+
+
+@pytest.mark.parametrize("error", [RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried "
+                                                "to allocate 123456789 bytes"), MemoryError()])
+def test_out_of_memory_names_max_size_and_max_memory(tiny_workspace, monkeypatch, error):
+    import cider_pipeline.planesweep as ps
+
+    ws = tiny_workspace
+    real = ps.plane_sweep
+    calls = []
+
+    def oom(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise error
+        return real(*a, **k)
+
+    monkeypatch.setattr(ps, "plane_sweep", oom)
+    code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
+    assert code == 1
+    line = one_line_error(out)
+    assert "out of memory on view 1 at max size 64" in line
+    assert "--max-size" in line and "--max-memory" in line
+    assert workspace.depth_paths(ws, 0)["depth"].exists()  # the view before is kept
+    assert not workspace.depth_paths(ws, 1)["depth"].exists() and temporary_files(ws) == []
+
+
+def test_memory_error_outside_the_network_is_one_line_too(tiny_workspace, monkeypatch):
+    from cider_pipeline import fuse
+
+    assert run("depth", tiny_workspace, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)[0] == 0
+
+    def oom(*a, **k):
+        raise MemoryError
+
+    monkeypatch.setattr(fuse, "fuse_views", oom)
+    code, out = run("fuse", tiny_workspace)
+    assert code == 1 and "out of memory" in one_line_error(out) and "--max-size" in out
+
+
+# --- changed inputs: only what is stale is recomputed ---------------------------------------
+
+def test_changed_image_recomputes_only_the_views_that_use_it(tiny_workspace):
+    ws = tiny_workspace
+    args = ["depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8, "--num-views", 3]
+    assert run(*args)[0] == 0
+    pairs = mvsnet.read_pair(ws / "pair.txt")
+    users = {i for i, srcs in pairs.items() if i == 2 or 2 in [s for s, _ in srcs[:2]]}
+    assert 0 < len(users) < 6
+    mtimes = {i: workspace.depth_paths(ws, i)["depth"].stat().st_mtime_ns for i in range(6)}
+    name = (ws / "image_names.txt").read_text().split()[2]
+    rng = np.random.default_rng(5)
+    write_image(ws / "images" / name, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    code, out = run(*args)
+    assert code == 0 and f"{len(users)} views computed, {6 - len(users)} up to date" in out, out
+    changed = {i for i in range(6) if workspace.depth_paths(ws, i)["depth"].stat().st_mtime_ns != mtimes[i]}
+    assert changed == users
+    # another checkpoint (or method) changes every view
+    code, out = run("depth", ws, "--max-size", 64, "--num-depths", 8, "--num-views", 3)
+    assert code == 0 and "6 views computed" in out, out
+
+
+def test_an_added_photo_redoes_sfm_then_the_stale_depth(tmp_path):
+    from test_sfm import ring_scene, write_pinhole_model
+
+    cams, points, vis = ring_scene(n=7)
+    write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams[:6], points, vis[:6])
+    out = tmp_path / "ws"
+    assert run("sfm", tmp_path / "photos", out, "--from-colmap", tmp_path / "model")[0] == 0
+    assert "sfm: up to date" in run("sfm", tmp_path / "photos", out, "--from-colmap", tmp_path / "model")[1]
+    dargs = ["depth", out, "--method", "planesweep", "--max-size", 96, "--num-depths", 8, "--num-views", 3]
+    assert run(*dargs)[0] == 0
+    used = {i: [s for s, _ in p[:2]] for i, p in mvsnet.read_pair(out / "pair.txt").items()}
+    # a seventh photo (a new model with it): SfM is redone; depth recomputes the new view and
+    # the views whose source views changed, and only those
+    write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams, points, vis)
+    code, text = run("sfm", tmp_path / "photos", out, "--from-colmap", tmp_path / "model")
+    assert code == 0 and "up to date" not in text and "7 of 7 images registered" in text, text
+    now = {i: [s for s, _ in p[:2]] for i, p in mvsnet.read_pair(out / "pair.txt").items()}
+    stale = [i for i in now if used.get(i) != now[i]]
+    assert 6 in stale and len(stale) < 7
+    code, text = run(*dargs)
+    assert code == 0 and f"{len(stale)} views computed, {7 - len(stale)} up to date" in text, text
+    assert len(list((out / "depth").glob("*_depth.pfm"))) == 7
+
+
+# --- determinism ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", ["cider", "planesweep"])
+def test_same_inputs_give_byte_identical_depth_maps_and_cloud(tmp_path, method):
+    a = make_workspace(tmp_path / "a", width=128, height=96)
+    b = tmp_path / "b"
+    shutil.copytree(a, b)
+    for ws in (a, b):
+        code, out = run("depth", ws, "--method", method, "--max-size", 96, "--num-depths", 8,
+                        "--num-views", 3)
+        assert code == 0, out
+        code, out = run("fuse", ws, "--min-confidence", 0.0, "--min-views", 2)
+        assert code == 0, out
+    sa, sb = snapshot(a), snapshot(b)
+    files = [k for k in sa if k.endswith((".pfm", ".ply", ".bin", ".png"))]
+    assert len([k for k in files if k.endswith("_depth.pfm")]) == 6 and "fused.ply" in files
+    for k in files:
+        assert sa[k] == sb[k], k

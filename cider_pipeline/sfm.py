@@ -1,6 +1,9 @@
 """Structure from motion: photos in, a cider workspace (COLMAP dense workspace + MVSNet files) out.
 
-``main(image_dir, out_dir, conf)`` runs, with pycolmap,
+``main(image_dir, out_dir, conf)`` lists the photos (:func:`list_images`: unreadable, tiny and
+duplicate ones skipped with a warning), gives COLMAP upright 8-bit RGB copies of those it would
+read differently from the other stages (:func:`prepare_photos`: EXIF orientation, CMYK,
+16-bit, palette, grayscale; same names), and runs, with pycolmap,
 
 1. SIFT feature extraction (``confs[conf]['features']``),
 2. matching (exhaustive by default; sequential for videos/ordered captures; spatial from GPS),

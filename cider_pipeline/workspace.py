@@ -4,7 +4,9 @@ It is a COLMAP dense workspace (what ``colmap image_undistorter`` writes) that i
 MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
 
     OUT/
-      images/                     undistorted PINHOLE images (COLMAP names)
+      images/                     undistorted PINHOLE images (COLMAP names = the photos' names),
+                                  upright 8-bit RGB: SfM reads normalised copies of the photos
+                                  (EXIF orientation applied, see sfm.prepare_photos)
       sparse/                     COLMAP model of those images: cameras.bin, images.bin, points3D.bin
       stereo/depth_maps/          COLMAP-format depth maps  NAME.geometric.bin
       stereo/normal_maps/         COLMAP-format normal maps NAME.geometric.bin
@@ -17,7 +19,7 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       depth/NNNNNNNN_cam.txt      the camera of the depth map's own resolution
       depth/NNNNNNNN_depth.png    preview: coloured depth;  NNNNNNNN_conf.png: preview of confidence
       fused.ply                   fused, coloured point cloud with normals (binary PLY)
-      sfm/                        SfM intermediates: database.db, models/
+      sfm/                        SfM intermediates: database.db, models/ (and .run-* while it runs)
       records/STAGE.json          each stage's settings and input fingerprints (resume and staleness)
 
 A plain MVSNet folder (``images/00000000.jpg``, ``cams/``, ``pair.txt``, e.g. preprocessed

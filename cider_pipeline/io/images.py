@@ -117,7 +117,7 @@ def needs_normalising(path) -> str | None:
     """
     path = Path(path)
     with open(path, "rb") as f:
-        head = f.read(1 << 16)
+        head = f.read(1 << 18)  # the frame header follows EXIF (with its thumbnail, up to 64 KiB)
     if head[:2] == b"\xff\xd8":
         comps, precision, orientation = _jpeg_header(head)
         if orientation != 1:

@@ -761,6 +761,40 @@ def triangulate_known(run_dir: Path, image_dir: Path, known: dict[str, Camera], 
     return model, rec, skipped
 
 
+OTHER_MODELS = "other_models"
+
+
+def _write_other_models(out: Path, run_dir: Path, recs: dict, others: list[dict], photos: Path,
+                        num_threads: int, num_sources: int, min_points_per_view: int) -> None:
+    """Write each model of ``others`` found in ``recs`` as a workspace ``OUT/other_models/INDEX``
+    (``cider depth`` and ``cider fuse`` run on it as on OUT); earlier ones are replaced or removed."""
+    staging = run_dir / "other"
+    for m in others:
+        k = m["index"]
+        if k not in recs:
+            continue
+        m["workspace"] = None
+        if m["registered"] < MIN_REGISTERED:
+            logger.warning("sfm: model %d has %d images (need %d); not written", k, m["registered"], MIN_REGISTERED)
+            continue
+        kdir = run_dir / "models" / str(k)
+        if not (kdir / "images.bin").is_file():
+            kdir.mkdir(parents=True, exist_ok=True)
+            recs[k].write(str(kdir))
+        try:
+            model, paths = _undistort(kdir, photos, run_dir / f"undistorted-{k}", num_threads)
+            write_workspace_from_cameras(staging / OTHER_MODELS / str(k), paths, model.cameras, model.points,
+                                         model.visibility, names=model.names, colors=model.colors,
+                                         observations=model.observations, num_sources=num_sources,
+                                         min_points_per_view=min_points_per_view, move_images=True)
+        except CiderError as e:
+            logger.warning("sfm: model %d not written: %s", k, e)
+            continue
+        m["workspace"] = str(out / OTHER_MODELS / str(k))
+        logger.info("sfm: model %d (%d images) written to %s", k, m["registered"], m["workspace"])
+    replace_outputs(staging, out, [OTHER_MODELS])
+
+
 def _outputs_exist(out: Path, summary: dict) -> bool:
     views = summary.get("view_names") or []
     if not views:
@@ -778,7 +812,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
          single_camera: bool = False, max_image_size: int | None = None, num_threads: int = -1,
          from_colmap=None, min_points_per_view: int = 10, num_sources: int = 10,
          overwrite: bool = False, verbose: bool = False, progress: bool = True,
-         cameras=None) -> dict:
+         cameras=None, all_models: bool = False) -> dict:
     """Run SfM on the photos of ``image_dir`` (or import ``from_colmap``) into the workspace ``out_dir``.
 
     ``cameras`` (a camera file or folder in any format of
@@ -793,7 +827,9 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
 
     Returns a summary dict (also stored in ``OUT/records/sfm.json``): ``images`` (image files
     found), ``images_skipped`` (unreadable: name, reason), ``registered``, ``unregistered``
-    (names), ``model`` and ``other_models`` (index, registered, points, reprojection error),
+    (names), ``model`` and ``other_models`` (index, registered, points, reprojection error;
+    with ``all_models``, ``workspace``: where the model was written as a workspace of its own,
+    ``OUT/other_models/INDEX``, or None when it has too few images or views),
     ``views`` (number of accepted views), ``view_names`` (view i = line i of image_names.txt),
     ``accepted`` (indices), ``rejected`` (index, name, reason), ``num_points``,
     ``stage_times`` (seconds), ``skipped`` (True when the recorded result was up to date),
@@ -865,6 +901,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
         settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,
                     "single_camera": bool(single_camera),
                     "min_points_per_view": int(min_points_per_view), "num_sources": int(num_sources)}
+        if all_models:
+            settings["all_models"] = True
     settings = _jsonable(settings)
     times["inputs"] = time.perf_counter() - t
 
@@ -878,6 +916,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     sfm_dir.mkdir(parents=True, exist_ok=True)
     run_dir = Path(tempfile.mkdtemp(prefix=".run-", dir=sfm_dir))
     other_models: list[dict] = []
+    recs: dict = {}
     model_stats: dict | None = None
     try:
         with colmap_log(verbose):
@@ -978,6 +1017,9 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                                           observations=model.observations, num_sources=num_sources,
                                           min_points_per_view=min_points_per_view, move_images=move)
         times["write"] = time.perf_counter() - t
+        if from_colmap is None and cameras is None:  # the other models: written, or old ones removed
+            _write_other_models(out, run_dir, recs if all_models else {}, other_models, photos,
+                                num_threads, num_sources, min_points_per_view)
         if from_colmap is None:  # keep the SfM intermediates of the run that made the workspace
             replace_outputs(run_dir, sfm_dir, ["database.db", "models"])
     finally:

@@ -20,6 +20,7 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       depth/NNNNNNNN_depth.png    preview: coloured depth;  NNNNNNNN_conf.png: preview of confidence
       fused.ply                   fused, coloured point cloud with normals (binary PLY)
       sfm/                        SfM intermediates: database.db, models/ (and .run-* while it runs)
+      other_models/N/             with `cider sfm --all-models`: each other disconnected model, a workspace
       records/STAGE.json          each stage's settings and input fingerprints (resume and staleness)
 
 A plain MVSNet folder (``images/00000000.jpg``, ``cams/``, ``pair.txt``, e.g. preprocessed

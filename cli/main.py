@@ -115,6 +115,9 @@ def sfm_options(f):
         click.option("--num-threads", type=int, default=-1, show_default=True, help="Threads (-1: all cores)."),
         click.option("--from-colmap", type=click.Path(), default=None,
                      help="Start from this existing COLMAP sparse model (text or binary) instead of running SfM."),
+        click.option("--all-models", is_flag=True,
+                     help="When SfM finds several disconnected models, also write each of the others as "
+                          "a workspace OUT/other_models/N (default: keep the largest, report the others)."),
         click.option("--cameras", type=click.Path(), default=None,
                      help="Known calibrated cameras (Middlebury *_par.txt, Strecha *.camera folder, DTU "
                           "cameras.npz, COLMAP model): poses are held fixed, points are triangulated."),
@@ -171,7 +174,8 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
         photos, out, o["sfm_preset"], matcher=None if o["matcher"] == "auto" else o["matcher"],
         mapper=o["mapper"], camera_model=o["camera_model"], single_camera=o["single_camera"],
         max_image_size=o["max_image_size"], num_threads=o["num_threads"], from_colmap=o["from_colmap"],
-        cameras=o["cameras"], overwrite=overwrite, verbose=verbose, progress=progress)
+        cameras=o["cameras"], all_models=o["all_models"], overwrite=overwrite, verbose=verbose,
+        progress=progress)
 
 
 def _run_depth(out, o, overwrite):
@@ -198,7 +202,10 @@ def _report_sfm(s):
     for r in s.get("rejected", []) or []:
         click.echo(f"  rejected view: {r}")
     for m in s.get("other_models", []) or []:
-        click.echo(f"  another model was not kept: {m}")
+        where = m.get("workspace")
+        click.echo(f"  another model ({m.get('registered')} images, {m.get('points')} points) "
+                   + (f"written to {where}" if where else "was not written (too few images or views)"
+                      if "workspace" in m else "was not kept (--all-models writes it)"))
 
 
 def _report_depth(s):
@@ -226,8 +233,11 @@ def _report_fuse(s):
 def sfm(ctx, photos, out, overwrite, **o):
     """Camera poses from the photos in PHOTOS; writes the workspace OUT.
 
-    Runs COLMAP (SIFT, matching, mapping), keeps the largest model, undistorts the images to
-    PINHOLE, selects source views and depth ranges, and writes COLMAP and MVSNet formats.
+    Runs COLMAP (SIFT, matching, mapping), keeps the largest model (--all-models: the others
+    too, in OUT/other_models/N), undistorts the images to PINHOLE, selects source views and
+    depth ranges, and writes COLMAP and MVSNet formats. Unreadable, tiny and duplicate photos
+    are skipped with a warning; rotated (EXIF), 16-bit, grayscale, palette and CMYK photos are
+    read upright as 8-bit RGB.
     """
     with workspace_lock(out):
         _report_sfm(_run_sfm(photos, out, o, overwrite, ctx.obj["verbose"]))

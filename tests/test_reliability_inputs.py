@@ -6,6 +6,7 @@ the run stops, and the warning where it goes on.
 """
 import logging
 import os
+import shutil
 import struct
 import zlib
 
@@ -296,3 +297,33 @@ def test_mixed_sizes_with_a_single_camera_are_an_error(tmp_path):
     assert "3.png: is 128x96 but 0.png is 96x72" in line and "--single-camera" in line
     assert not (tmp_path / "out" / "sparse").exists()
 
+
+
+@pytest.mark.slow
+def test_disconnected_models_largest_kept_others_reported_or_written(tmp_path):
+    from conftest import SHARED_DATA
+
+    if not (SHARED_DATA / "kermit").is_dir():
+        pytest.skip("shared data not available")
+    d = tmp_path / "photos"
+    d.mkdir()
+    for s in TEMPLE6:  # two scenes in one folder: two models
+        shutil.copy(EXAMPLE / s, d / s)
+    for f in sorted((SHARED_DATA / "kermit").glob("*.jpg"))[:6]:
+        shutil.copy(f, d / f.name)
+    out = tmp_path / "out"
+    args = ["sfm", d, out, "--sfm-preset", "fast", "--max-image-size", 640, "--num-threads", 1]
+    code, text = run(*args, "--all-models")
+    assert code == 0, text
+    assert "6 of 12 images registered" in text
+    other = out / "other_models" / "1"
+    assert "another model (6 images, " in text and f"written to {other}" in text, text
+    kept = {v.name[:6] for v in workspace.load_views(out)}
+    views = workspace.load_views(other)
+    assert len(views) == 6 and {v.name[:6] for v in views} != kept  # the other scene
+    code, text = run("depth", other, "--method", "planesweep", "--max-size", 96, "--num-depths", 8)
+    assert code == 0, text
+    # without the flag: the largest kept, the other reported, and the old copy removed
+    code, text = run(*args)
+    assert code == 0 and "was not kept (--all-models writes it)" in text, text
+    assert not (out / "other_models").exists()

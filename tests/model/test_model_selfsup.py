@@ -58,8 +58,11 @@ def test_photometric_loss_grows_with_the_depth_error(scene):
     gt_low = torch.from_numpy(scene.depths[0][::4, ::4].copy())[None]  # feature pixel k = image pixel 4k
     losses = [float(photometric_loss(imgs, K, R, t, gt_low * f)) for f in (1.0, 1.02, 1.05, 1.15)]
     assert losses[0] < losses[1] < losses[2] < losses[3]
-    # GT depth sampled at 1/4 and interpolated back blurs the occlusion edges: ~0.09 remains
-    assert losses[0] < 0.75 * losses[2]
+    # over the pixels some source sees (no constant cost for unseen ones): GT depth sampled at 1/4
+    # and interpolated back blurs the occlusion edges, ~0.09 remains
+    seen = [float(photometric_loss(imgs, K, R, t, gt_low * f, SelfSupWeights(invalid_cost=None)))
+            for f in (1.0, 1.05)]
+    assert seen[0] < 0.75 * seen[1]
 
 
 def test_photometric_loss_is_differentiable_in_depth(scene):

@@ -7,7 +7,7 @@ sums), never the stack of all N-1 warped volumes.
 
 from __future__ import annotations
 
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import torch
 from torch import Tensor
@@ -39,7 +39,7 @@ def group_correlation(ref_feat: Tensor, warped: Tensor, groups: int) -> Tensor:
 def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor]],
                       K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                       K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor,
-                      similarity: str = "agc", groups: int = 8) -> Tensor:
+                      similarity: str = "agc", groups: int = 8, depth_chunk: Optional[int] = None) -> Tensor:
     """Plane-sweep cost volume of the reference view.
 
     Args:
@@ -58,6 +58,13 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
             along D) -> (B, C, D, H, W), computed as E[x^2] - E[x]^2 from
             running sums.
         groups: G for ``'agc'``.
+        depth_chunk: planes warped at a time on the no-gradient path (default
+            :func:`default_depth_chunk`).
+
+    Without gradients (inference) the volume is built by :func:`_cost_volume_lowmem`: planes
+    in chunks, in-place accumulation, output in channels-last-3D layout; with gradients by
+    the plain out-of-place code below.  Both give the same values (to float rounding:
+    ``tests/model/test_model_cost_volume.py``).
     """
     if torch.is_tensor(src_feats):
         if src_feats.dim() != 5:
@@ -71,6 +78,13 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
     if K_src.shape[1] != S or R_src.shape[1] != S or t_src.shape[1] != S:
         raise ValueError(f"{S} source feature maps but cameras for {K_src.shape[1]}/{R_src.shape[1]}/{t_src.shape[1]}")
     H, W = ref_feat.shape[-2:]
+
+    needs_grad = torch.is_grad_enabled() and (
+        ref_feat.requires_grad or depths.requires_grad or any(x.requires_grad for x in srcs)
+        or any(m.requires_grad for m in (K_ref, R_ref, t_ref, K_src, R_src, t_src)))
+    if not needs_grad and similarity in ("agc", "variance"):
+        return _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths,
+                                   similarity, groups, depth_chunk)
 
     if similarity == "agc":
         acc = None
@@ -97,3 +111,62 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
         return vol_sq / n - mean * mean
 
     raise ValueError(f"unknown similarity {similarity!r} (expected 'agc' or 'variance')")
+
+
+def default_depth_chunk(num_depths: int, channels: int, out_channels: int) -> int:
+    """Planes warped at a time: the chunk's warped volume is at most the output's size."""
+    return max(1, min(num_depths, (num_depths * out_channels) // channels))
+
+
+def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths,
+                        similarity, groups, depth_chunk):
+    """The inference path of :func:`build_cost_volume` (no autograd).
+
+    The output (B, G or C, D, H, W) is allocated once in channels-last-3D layout (what the
+    regularisation runs in, see :mod:`.optimize`) and filled ``depth_chunk`` planes at a
+    time; per chunk one warped source (C channels) and, for the variance, two running sums
+    of the chunk are alive, so the working memory beyond the output is about one output's
+    size (AGC) or 3/4 of it (variance, chunk D/4).
+    """
+    B, C, H, W = ref_feat.shape
+    S = len(srcs)
+    D = depths.shape[1]
+    out_c = groups if similarity == "agc" else C
+    if depth_chunk is None:
+        depth_chunk = default_depth_chunk(D, C, out_c if similarity == "agc" else C // 4)
+    out = torch.empty((B, out_c, D, H, W), dtype=ref_feat.dtype, device=ref_feat.device,
+                      memory_format=torch.channels_last_3d)
+    ref_vol = ref_feat.unsqueeze(2)
+    per = C // groups if similarity == "agc" else 1
+    for d0 in range(0, D, depth_chunk):
+        d1 = min(D, d0 + depth_chunk)
+        dep = depths[:, d0:d1]
+        if similarity == "agc":
+            acc = None
+            for s in range(S):
+                warped = homography_warp(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
+                                         dep, out_hw=(H, W))
+                warped.mul_(ref_vol)
+                corr = warped.view(B, groups, per, d1 - d0, H, W).sum(dim=2)
+                del warped
+                if acc is None:
+                    acc = corr
+                else:
+                    acc.add_(corr)
+                del corr
+            out[:, :, d0:d1] = acc.div_(per).div_(S)
+        else:
+            vol_sum = ref_vol.expand(B, C, d1 - d0, H, W).clone()
+            vol_sq = vol_sum * vol_sum
+            for s in range(S):
+                warped = homography_warp(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
+                                         dep, out_hw=(H, W))
+                vol_sum.add_(warped)
+                vol_sq.addcmul_(warped, warped)
+                del warped
+            n = S + 1
+            vol_sum.div_(n)
+            vol_sq.div_(n).sub_(vol_sum.mul_(vol_sum))
+            out[:, :, d0:d1] = vol_sq
+            del vol_sum, vol_sq
+    return out

@@ -103,7 +103,7 @@ class ResidualBlock3D(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         y = self.conv10(self.conv9(x))
-        return self.conv12(self.conv11(y)) + y
+        return self.conv12(self.conv11(y)).add_(y)      # in place: the sum's backward needs no input
 
 
 class UNet3D(nn.Module):
@@ -126,8 +126,10 @@ class UNet3D(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         c2 = self.conv2(self.conv1(x))
         c4 = self.conv4(self.conv3(c2))
-        c5 = F.relu(self.conv5(c4, c2.shape[2:]) + c2)
-        return F.relu(self.conv6(c5, x.shape[2:]) + x)
+        # in place on the fresh deconv + BN outputs (their backward does not need them)
+        c5 = F.relu_(self.conv5(c4, c2.shape[2:]).add_(c2))
+        del c2, c4
+        return F.relu_(self.conv6(c5, x.shape[2:]).add_(x))
 
 
 class CostRegularization(nn.Module):

@@ -84,3 +84,20 @@ def test_variance_equals_torch_var_over_views(S):
 def test_unknown_similarity_raises():
     with pytest.raises(ValueError):
         build_cost_volume(*_setup(S=1), similarity="ncc")
+
+
+@pytest.mark.parametrize("similarity", ["agc", "variance"])
+@pytest.mark.parametrize("chunk", [None, 1, 2, 5])
+def test_inference_path_equals_autograd_path(similarity, chunk):
+    """The no-grad path (depth chunks, in place, channels-last output) equals the plain one.
+
+    Tolerance: 1e-12 (float64), i.e. equal up to rounding order.
+    """
+    args = list(_setup(S=3))
+    with torch.no_grad():
+        fast = build_cost_volume(*args, similarity=similarity, depth_chunk=chunk)
+    src = args[1].clone().requires_grad_(True)
+    plain = build_cost_volume(args[0], src, *args[2:], similarity=similarity)
+    assert plain.requires_grad
+    assert fast.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(fast, plain.detach(), rtol=1e-12, atol=1e-12)

@@ -160,10 +160,61 @@ def depth_camera(ref_camera: Camera, offset: float = 0.0, scale: float = 0.25) -
     return cam
 
 
-def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device):
-    with torch.inference_mode():
-        out = model(inp.images.to(device), inp.K.to(device), inp.R.to(device), inp.t.to(device),
-                    inp.depth_min.to(device), inp.depth_max.to(device), num_depths)
+def parse_memory(text) -> int | None:
+    """Bytes of a memory size such as ``8G``, ``8GiB``, ``500M``, ``1.5g`` or plain bytes (None: None)."""
+    if text is None:
+        return None
+    if isinstance(text, (int, float)):
+        return int(text)
+    t = str(text).strip().lower().replace("ib", "").replace("b", "")
+    mult = {"k": 2 ** 10, "m": 2 ** 20, "g": 2 ** 30, "t": 2 ** 40}
+    try:
+        if t and t[-1] in mult:
+            return int(float(t[:-1]) * mult[t[-1]])
+        return int(float(t))
+    except ValueError:
+        raise CiderError(f"--max-memory: cannot read {text!r} (e.g. 8G, 500M)") from None
+
+
+def available_memory() -> int:
+    """Bytes the machine has free now (MemAvailable of /proc/meminfo; 8 GiB if unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 8 * 2 ** 30
+
+
+def plan_network_tile(model, inp: NetworkInput, num_depths: int, max_memory: int | None) -> int | None:
+    """The tile core size (feature pixels) for a budget of ``max_memory`` bytes, None: untiled.
+
+    Raises CiderError when even the smallest tile does not fit.
+    """
+    from .model.tiling import plan_tile
+
+    budget = int(0.85 * available_memory()) if max_memory is None else max_memory
+    _, N, _, Hp, Wp = inp.images.shape
+    h, w = Hp // 4, Wp // 4
+    try:
+        return plan_tile(model.config, h, w, num_depths, N, budget)
+    except MemoryError as e:
+        raise CiderError(f"out of memory: {e} at {Wp}x{Hp}, D={num_depths}, N={N}; "
+                         "lower --max-size or --num-depths, or raise --max-memory") from None
+
+
+def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device, tile: int | None = None):
+    """Depth and confidence of the reference view; ``tile``: see :mod:`.model.tiling`."""
+    args = (inp.images.to(device), inp.K.to(device), inp.R.to(device), inp.t.to(device),
+            inp.depth_min.to(device), inp.depth_max.to(device), num_depths)
+    if tile is not None:
+        from .model.tiling import tiled_forward
+        out = tiled_forward(model, *args, tile=tile)
+    else:
+        with torch.inference_mode():
+            out = model(*args)
     return out["depth"][0].float().cpu().numpy(), out["confidence"][0].float().cpu().numpy()
 
 
@@ -217,8 +268,14 @@ def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int],
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
          device: str = "auto", overwrite: bool = False, progress: bool = True,
-         views_subset: list[int] | None = None) -> dict:
-    """Compute depth maps for every view of ``workspace_dir``; returns a summary dict."""
+         views_subset: list[int] | None = None, max_memory=None) -> dict:
+    """Compute depth maps for every view of ``workspace_dir``; returns a summary dict.
+
+    ``max_memory`` (bytes or a string such as ``"8G"``; default: what the machine has free
+    when each view starts, on the CPU) bounds the network's working memory: a view that would
+    need more runs in overlapping spatial tiles (:mod:`.model.tiling`; the same result up to
+    float rounding).  It does not enter the view's settings fingerprint.
+    """
     from tqdm import tqdm
 
     if conf not in confs:
@@ -239,6 +296,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     views = ws.load_views(root, c["num_depths"])
     by_index = {v.index: v for v in views}
     dev = pick_device(device)
+    budget = parse_memory(max_memory)
     t0 = time.time()
 
     if method == "cider":
@@ -280,12 +338,19 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
 
     done = dict(done_keys)
     cache: dict = {}
+    tiled = []
     bar = tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress)
     for v, srcs, key in bar:
         inp = prepare_input(views, v.index, srcs, c["max_size"], cache)
+        tile = None
+        if method == "cider" and (dev.type == "cpu" or budget is not None):
+            tile = plan_network_tile(model, inp, c["num_depths"], budget)
+            if tile is not None:
+                tiled.append(v.index)
+                logger.info("view %d: tiles of %d feature pixels (memory budget)", v.index, tile)
         try:
             if method == "cider":
-                depth, confmap = run_network(model, inp, c["num_depths"], dev)
+                depth, confmap = run_network(model, inp, c["num_depths"], dev, tile)
             else:
                 from .planesweep import plane_sweep
                 depth, confmap = plane_sweep(inp, c["num_depths"], dev)
@@ -308,5 +373,5 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),
         "no_sources": no_sources, "random_weights": bool(meta.get("random")),
-        "method": method, "device": str(dev), "seconds": time.time() - t0, **c,
+        "method": method, "device": str(dev), "seconds": time.time() - t0, "tiled": tiled, **c,
     }

@@ -129,6 +129,9 @@ def depth_options(f):
                      help="Views per depth map N, the reference included (default 5)."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
+        click.option("--max-memory", default=None,
+                     help="Memory budget of the network, e.g. 8G (default: what the machine has free); "
+                          "larger views run in overlapping tiles with the same result."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -169,7 +172,7 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      device=o["device"], overwrite=overwrite)
+                      device=o["device"], overwrite=overwrite, max_memory=o.get("max_memory"))
 
 
 def _run_fuse(out, o, overwrite, output=None):

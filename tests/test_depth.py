@@ -107,3 +107,28 @@ def test_depth_runs_on_an_mvsnet_folder(tmp_path):
         np.testing.assert_array_equal(cm, d)
         assert p["depth_png"].exists() and p["conf_png"].exists()
     assert (root / "stereo" / "fusion.cfg").read_text().split() == [v.name for v in views]
+
+
+def test_memory_budget_tiles_and_matches_untiled(tmp_path):
+    """A budget below the view's need makes `cider depth` tile it; the maps equal the untiled
+    ones to 1e-4 (relative and absolute; depths are 1..3), and a budget too small for any tile
+    is an error that names --max-memory and --max-size."""
+    out = {}
+    for name, budget in (("untiled", "100G"), ("tiled", "60M")):
+        root = tmp_path / name
+        write_mvsnet_folder(root, w=512, h=384)
+        s = depth.main(root, num_depths=11, num_views=3, max_size=512, views_subset=[0, 1],
+                       progress=False, max_memory=budget)
+        assert s["tiled"] == ([] if name == "untiled" else [0, 1])
+        out[name] = [(read_pfm(ws.depth_paths(root, i)["depth"]), read_pfm(ws.depth_paths(root, i)["conf"]))
+                     for i in (0, 1)]
+    for (d0, c0), (d1, c1) in zip(out["untiled"], out["tiled"]):
+        assert d0.shape == (96, 128) and d0.std() > 0.05
+        np.testing.assert_allclose(d1, d0, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(c1, c0, rtol=1e-4, atol=1e-4)
+    root = tmp_path / "tiny"
+    write_mvsnet_folder(root, w=512, h=384)
+    with pytest.raises(depth.CiderError, match="--max-memory") as e:
+        depth.main(root, num_depths=11, num_views=3, max_size=512, progress=False, max_memory="2M")
+    assert "--max-size" in str(e.value)
+    assert depth.parse_memory("1.5G") == int(1.5 * 2 ** 30) and depth.parse_memory("500MiB") == 500 * 2 ** 20

@@ -1,0 +1,259 @@
+"""Speed and memory: network inference, fusion against COLMAP's, SfM stages, end to end.
+
+    python benchmarks/speed.py inference --out bench/speed_inference.json
+    python benchmarks/speed.py inference --sizes 640x480 --depths 96 --models base,cider   # a quick run
+    python benchmarks/speed.py fusion WS --gt GT [--images IMAGES --masks MASKS]
+    python benchmarks/speed.py sfm --out bench/speed_sfm.json
+    python benchmarks/speed.py e2e --out bench/speed_e2e.json
+
+``inference``: for each model preset x size x D (N views, random weights, ``for_inference``
+applied) one child process builds the network and random inputs, runs a warm-up forward at a
+small size, then one timed forward (``--repeats`` for more).  Reported per run: wall time of the
+forward, the child's peak RSS (``ru_maxrss``) and its RSS just before the timed forward
+("base"), so ``peak - base`` is the forward's own working memory; each as a ratio to the Base
+model of the same size and D measured in the same invocation.  FLOPs of the forward are counted
+from the layer shapes of the timed forward (forward hooks on every convolution: 2 x MACs; the
+cost volume, softmax and regression are not counted, so the rate is a lower bound), and the
+achieved rate is given as a share of a large float32 matrix product's rate measured in the same
+invocation with the same threads.  On a GPU, peak memory is ``torch.cuda.max_memory_allocated``.
+
+Timings on the project machine are 2-core CPU figures on a shared machine: compare ratios
+within one invocation.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+MODELS = ("base", "agc", "agc-idr", "cider")
+SIZES = ("1600x1200", "1920x1056")
+DEPTHS = (192, 256)
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def synthetic_input(width: int, height: int, num_views: int, seed: int = 0):
+    """Random images and a row of cameras looking at a scene 2..6 units away (float32, CPU)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(1, num_views, 3, height, width, generator=g)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]]).expand(1, num_views, 3, 3).clone()
+    R = torch.eye(3).expand(1, num_views, 3, 3).clone()
+    t = torch.zeros(1, num_views, 3)
+    for i in range(1, num_views):
+        t[0, i, 0] = 0.15 * ((i + 1) // 2) * (1 if i % 2 else -1)
+    return images, K, R, t, torch.tensor([2.0]), torch.tensor([6.0])
+
+
+def conv_flops(model, fn):
+    """Run ``fn()`` with hooks counting 2 x multiply-adds of every conv; returns (result, flops)."""
+    from torch import nn
+
+    total = [0]
+
+    def hook(m, inp, out):
+        k = 1
+        for s in m.kernel_size:
+            k *= s
+        if isinstance(m, (nn.ConvTranspose3d, nn.ConvTranspose2d)):
+            n = inp[0].numel() // inp[0].shape[1]          # every input voxel scatters k x Cout
+            total[0] += 2 * n * k * m.in_channels * m.out_channels // m.groups
+        else:
+            n = out.numel() // out.shape[1]
+            total[0] += 2 * n * k * m.in_channels * m.out_channels // m.groups
+
+    hs = [m.register_forward_hook(hook) for m in model.modules()
+          if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d, nn.ConvTranspose2d))]
+    try:
+        res = fn()
+    finally:
+        for h in hs:
+            h.remove()
+    return res, total[0]
+
+
+def child(args) -> dict:
+    """One measurement (runs in its own process)."""
+    import torch
+
+    from cider_pipeline.model import CIDER, PRESETS
+    from cider_pipeline.model.optimize import for_inference
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    torch.manual_seed(0)
+    model = CIDER(PRESETS[args.model])
+    model = for_inference(model.eval(), channels_last_3d=not args.no_channels_last).to(dev)
+    w, h = (int(x) for x in args.size.split("x"))
+
+    def run(inp, D):
+        images, K, R, t, dmin, dmax = (x.to(dev) for x in inp)
+        with torch.inference_mode():
+            out = model(images, K, R, t, dmin, dmax, D)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        return out
+
+    run(synthetic_input(160, 128, args.views), 16)          # warm-up: oneDNN primitives, allocator
+    inp = synthetic_input(w, h, args.views)
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    base_rss = _rss_bytes()
+    times = []
+    flops = 0
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        if r == 0:
+            _, flops = conv_flops(model, lambda: run(inp, args.num_depths))
+        else:
+            run(inp, args.num_depths)
+        times.append(time.perf_counter() - t0)
+    res = {"model": args.model, "size": args.size, "num_depths": args.num_depths, "views": args.views,
+           "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
+           "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+           "conv_flops": flops, "channels_last": not args.no_channels_last}
+    res["forward_rss"] = res["peak_rss"] - base_rss
+    if dev.type == "cuda":
+        res["peak_gpu"] = torch.cuda.max_memory_allocated()
+        res["forward_gpu"] = res["peak_gpu"] - base
+    res["gflops"] = flops / res["seconds"] / 1e9
+    return res
+
+
+def matmul_rate(n: int = 4096, device: str = "cpu", threads: int = 0, repeats: int = 3) -> float:
+    """GFLOP/s of an n x n float32 matrix product (best of ``repeats``)."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    a = torch.randn(n, n, device=dev)
+    b = torch.randn(n, n, device=dev)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
+
+
+def run_child(model, size, D, args) -> dict:
+    cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
+           "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
+           "--threads", str(args.threads)]
+    if args.no_channels_last:
+        cmd.append("--no-channels-last")
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        tail = (p.stderr or "").strip().splitlines()[-3:]
+        return {"model": model, "size": size, "num_depths": D, "error": " | ".join(tail) or f"rc {p.returncode}"}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def inference(args) -> dict:
+    models = args.models.split(",")
+    sizes = args.sizes.split(",")
+    depths = [int(d) for d in args.depths.split(",")]
+    rate0 = matmul_rate(device=args.device, threads=args.threads)
+    rows = []
+    for size in sizes:
+        for D in depths:
+            group = []
+            for m in models:
+                r = run_child(m, size, D, args)
+                group.append(r)
+                print(json.dumps(r), file=sys.stderr, flush=True)
+            base = next((r for r in group if r["model"] == "base" and "error" not in r), None)
+            for r in group:
+                if base is not None and "error" not in r:
+                    r["time_vs_base"] = r["seconds"] / base["seconds"]
+                    r["peak_vs_base"] = r["peak_rss"] / base["peak_rss"]
+                    r["forward_vs_base"] = r["forward_rss"] / base["forward_rss"]
+            rows += group
+    rate1 = matmul_rate(device=args.device, threads=args.threads)
+    rate = (rate0 + rate1) / 2
+    for r in rows:
+        if "gflops" in r:
+            r["share_of_matmul"] = r["gflops"] / rate
+    return {"matmul_gflops": rate, "matmul_gflops_before_after": [rate0, rate1], "rows": rows,
+            "views": args.views, "device": args.device}
+
+
+def print_inference(res: dict) -> None:
+    gb = 1024 ** 3
+    print(f"float32 matmul 4096^2: {res['matmul_gflops']:.1f} GFLOP/s "
+          f"(before {res['matmul_gflops_before_after'][0]:.1f}, after {res['matmul_gflops_before_after'][1]:.1f})")
+    print("| model | size | D | N | time s | x Base | peak RSS GiB | x Base | forward GiB | x Base | "
+          "conv GFLOP | GFLOP/s | share of matmul |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in res["rows"]:
+        if "error" in r:
+            print(f"| {r['model']} | {r['size']} | {r['num_depths']} | | error: {r['error'][:80]} |||||||||")
+            continue
+        def ratio(k):
+            return f"{r[k]:.2f}" if k in r else "-"
+        print(f"| {r['model']} | {r['size']} | {r['num_depths']} | {r['views']} | {r['seconds']:.1f} | "
+              f"{ratio('time_vs_base')} | {r['peak_rss'] / gb:.2f} | {ratio('peak_vs_base')} | "
+              f"{r['forward_rss'] / gb:.2f} | {ratio('forward_vs_base')} | {r['conv_flops'] / 1e9:.0f} | "
+              f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % |")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("inference", help="network time / memory / FLOP rate per model, size and D")
+    a.add_argument("--models", default=",".join(MODELS))
+    a.add_argument("--sizes", default=",".join(SIZES), help="comma-separated WxH (multiples of 4)")
+    a.add_argument("--depths", default=",".join(str(d) for d in DEPTHS))
+    a.add_argument("--views", type=int, default=5)
+    a.add_argument("--repeats", type=int, default=1)
+    a.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    a.add_argument("--device", default="cpu")
+    a.add_argument("--no-channels-last", action="store_true")
+    a.add_argument("--out", default=None, help="JSON output path")
+    c = sub.add_parser("_child")
+    c.add_argument("--model")
+    c.add_argument("--size")
+    c.add_argument("--num-depths", type=int)
+    c.add_argument("--views", type=int)
+    c.add_argument("--repeats", type=int, default=1)
+    c.add_argument("--threads", type=int, default=0)
+    c.add_argument("--device", default="cpu")
+    c.add_argument("--no-channels-last", action="store_true")
+    args = ap.parse_args(argv)
+    if args.cmd == "_child":
+        print(json.dumps(child(args)))
+        return
+    if args.cmd == "inference":
+        res = inference(args)
+        print_inference(res)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -221,6 +221,90 @@ def print_inference(res: dict) -> None:
               f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % |")
 
 
+def _eval_cloud(ply, ws, gt, images, masks):
+    from cider_pipeline import evaluate
+
+    r = evaluate.main_cloud(ply, gt, workspace=ws, image_dir=images, mask_dir=masks, progress=False)
+    keep = ("precision", "recall", "fscore", "f_score", "hull_precision", "num_points", "threshold")
+    return {k: r[k] for k in keep if k in r}
+
+
+def fusion(args) -> dict:
+    """Our fuser against pycolmap.stereo_fusion on the same workspace's depth maps."""
+    import pycolmap
+
+    from cider_pipeline import fuse
+
+    ws = Path(args.workspace)
+    ours_ply = Path(args.out_dir) / "ours.ply"
+    colmap_ply = Path(args.out_dir) / "colmap.ply"
+    ours_ply.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    s = fuse.main(ws, output=ours_ply, overwrite=True, progress=False)
+    t_ours = time.perf_counter() - t0
+    o = pycolmap.StereoFusionOptions()
+    o.min_num_pixels = s["settings"]["min_views"]       # the same consistency rules where COLMAP has them
+    o.max_reproj_error = s["settings"]["max_reproj_error"]
+    o.max_depth_error = s["settings"]["max_rel_depth_diff"]
+    t0 = time.perf_counter()
+    rec = pycolmap.stereo_fusion(colmap_ply, ws, input_type="geometric", options=o, output_type="ply")
+    t_colmap = time.perf_counter() - t0
+    res = {"workspace": str(ws), "ours": {"seconds": t_ours, "points": s["num_points"]},
+           "colmap": {"seconds": t_colmap, "points": rec.num_points3D(),
+                      "options": {"min_num_pixels": o.min_num_pixels, "max_reproj_error": o.max_reproj_error,
+                                  "max_depth_error": o.max_depth_error, "max_normal_error": o.max_normal_error}}}
+    res["time_ratio_colmap_over_ours"] = t_colmap / t_ours
+    if args.gt:
+        res["ours"]["eval"] = _eval_cloud(ours_ply, ws, args.gt, args.images, args.masks)
+        res["colmap"]["eval"] = _eval_cloud(colmap_ply, ws, args.gt, args.images, args.masks)
+    print(json.dumps(res, indent=1))
+    return res
+
+
+def sfm_stages(args) -> dict:
+    from cider_pipeline import sfm
+
+    data = REPO.parent / "shared" / "data"
+    sets = {"dtu_scan37": data / "dtu_scan37" / "images", "fountain-P11": data / "fountain-P11" / "images",
+            "templeSparseRing": REPO / "examples" / "templeSparseRing" / "images"}
+    res = {}
+    for name in args.sets.split(","):
+        out = Path(args.out_dir) / name
+        t0 = time.perf_counter()
+        s = sfm.main(sets[name], out, args.preset, overwrite=True, progress=False)
+        res[name] = {"seconds": time.perf_counter() - t0, "registered": s.get("registered"),
+                     "images": s.get("images"), "stage_times": s.get("stage_times")}
+        print(name, json.dumps(res[name]), flush=True)
+    return res
+
+
+def e2e(args) -> dict:
+    """`cider reconstruct` of the bundled example, seconds per stage (from its summaries)."""
+    import shutil
+
+    from cider_pipeline import depth, fuse, sfm
+
+    out = Path(args.out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    photos = REPO / "examples" / "templeSparseRing" / "images"
+    t = {}
+    t0 = time.perf_counter()
+    s = sfm.main(photos, out, "default", progress=False)
+    t["sfm"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d = depth.main(out, "default", num_depths=args.num_depths, progress=False)
+    t["depth"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    f = fuse.main(out, progress=False)
+    t["fuse"] = time.perf_counter() - t0
+    res = {"seconds": t, "total": sum(t.values()), "registered": s.get("registered"),
+           "views_with_depth": d["computed"] + d["skipped"], "num_depths": d["num_depths"],
+           "points": f["num_points"]}
+    print(json.dumps(res, indent=1))
+    return res
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -243,6 +327,22 @@ def main(argv=None) -> None:
     c.add_argument("--threads", type=int, default=0)
     c.add_argument("--device", default="cpu")
     c.add_argument("--no-channels-last", action="store_true")
+    f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
+    f.add_argument("workspace")
+    f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")
+    f.add_argument("--images", default=None)
+    f.add_argument("--masks", default=None)
+    f.add_argument("--out-dir", default="bench/speed_fusion")
+    f.add_argument("--out", default=None)
+    s_ = sub.add_parser("sfm", help="SfM stage times")
+    s_.add_argument("--sets", default="dtu_scan37,fountain-P11")
+    s_.add_argument("--preset", default="default")
+    s_.add_argument("--out-dir", default="bench/speed_sfm")
+    s_.add_argument("--out", default=None)
+    e = sub.add_parser("e2e", help="cider reconstruct of the bundled example, per stage")
+    e.add_argument("--num-depths", type=int, default=None)
+    e.add_argument("--out-dir", default="bench/speed_e2e")
+    e.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.cmd == "_child":
         print(json.dumps(child(args)))
@@ -250,6 +350,12 @@ def main(argv=None) -> None:
     if args.cmd == "inference":
         res = inference(args)
         print_inference(res)
+    elif args.cmd == "fusion":
+        res = fusion(args)
+    elif args.cmd == "sfm":
+        res = sfm_stages(args)
+    elif args.cmd == "e2e":
+        res = e2e(args)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=1))

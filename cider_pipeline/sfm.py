@@ -73,6 +73,24 @@ confs = {
 
 # --- small helpers ---------------------------------------------------------------------------
 
+#: With the matcher left to the preset ("auto"), sets of more images than this are matched
+#: sequentially (each image with the next ``sequential_overlap`` in name order) instead of
+#: exhaustively: exhaustive matching grows with the square of the image count.  pycolmap 4.2.1's
+#: other cheap matchers need a vocabulary tree (a download) or GPS positions.
+AUTO_EXHAUSTIVE_MAX_IMAGES = 100
+
+
+def auto_matcher(cfg: dict, num_images: int, explicit: str | None) -> dict:
+    """``cfg`` with the preset's exhaustive matcher switched to sequential for large sets,
+    unless the matcher was chosen explicitly (``explicit`` not None)."""
+    if explicit is None and cfg["matching"]["matcher"] == "exhaustive" \
+            and num_images > AUTO_EXHAUSTIVE_MAX_IMAGES:
+        logger.info("sfm: %d images (> %d): sequential matching (--matcher exhaustive to override)",
+                    num_images, AUTO_EXHAUSTIVE_MAX_IMAGES)
+        cfg["matching"]["matcher"] = "sequential"
+    return cfg
+
+
 def resolve_conf(conf, matcher: str | None = None, max_image_size: int | None = None) -> dict:
     """The preset ``conf`` (a name of :data:`confs`, or a dict like them) with the overrides."""
     if isinstance(conf, str):
@@ -746,6 +764,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
         images_found = len(names) + len(skipped_images)
         known, no_camera, cameras_unmatched = load_known_cameras(cameras, image_dir, names)
         names = sorted(known)
+        cfg = auto_matcher(cfg, len(names), matcher)
         inputs = {s: file_fingerprint(image_dir / s) for s in names}
         inputs.update(_camera_inputs(cameras))
         settings = {"mode": "cameras", "cameras_from": str(cameras.resolve()),
@@ -756,6 +775,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     else:
         cfg = resolve_conf(conf, matcher, max_image_size)
         names, skipped_images = list_images(image_dir)
+        cfg = auto_matcher(cfg, len(names), matcher)
         images_found = len(names) + len(skipped_images)
         inputs = {s: file_fingerprint(image_dir / s) for s in names}
         settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,

@@ -94,7 +94,7 @@ def sfm_options(f):
                      show_default=True, help="SfM preset (feature image size, feature count, matcher)."),
         click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "spatial"]),
                      default="auto", show_default=True,
-                     help="Feature matching: auto = the preset's choice (exhaustive for small sets)."),
+                     help="Feature matching: auto = the preset's (exhaustive) up to 100 images, sequential above."),
         click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
                      show_default=True, help="COLMAP incremental or global mapping."),
         click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,

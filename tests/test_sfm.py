@@ -353,3 +353,14 @@ def test_real_sfm_global_sequential_single_camera(tmp_path):
         db.close()
     rec = pycolmap.Reconstruction(str(tmp_path / "ws" / "sparse"))
     assert rec.num_cameras() == 1  # one undistorted camera shared by all views
+
+
+def test_auto_matcher_switches_large_sets_to_sequential():
+    from cider_pipeline.sfm import AUTO_EXHAUSTIVE_MAX_IMAGES, auto_matcher, resolve_conf
+
+    n = AUTO_EXHAUSTIVE_MAX_IMAGES
+    assert auto_matcher(resolve_conf("default"), n, None)["matching"]["matcher"] == "exhaustive"
+    assert auto_matcher(resolve_conf("default"), n + 1, None)["matching"]["matcher"] == "sequential"
+    # an explicit choice is kept
+    cfg = resolve_conf("default", matcher="exhaustive")
+    assert auto_matcher(cfg, n + 1, "exhaustive")["matching"]["matcher"] == "exhaustive"

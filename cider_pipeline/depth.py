@@ -39,6 +39,11 @@ confs = {
 
 METHODS = ("cider", "planesweep")
 
+#: Depth planes of the network where the preset's D is more than it was trained with: the
+#: packaged weights were trained with D <= 96 and score better at 96 than at 192, in half the
+#: time (docs/BENCHMARKS.md).  ``--num-depths`` overrides it.
+NETWORK_NUM_DEPTHS = {"default": 96}
+
 
 def pick_device(name: str = "auto") -> torch.device:
     if name == "auto":
@@ -283,6 +288,8 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     if method not in METHODS:
         raise CiderError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
     c = dict(confs[conf])
+    if method == "cider" and conf in NETWORK_NUM_DEPTHS:
+        c["num_depths"] = NETWORK_NUM_DEPTHS[conf]
     for k, v in (("max_size", max_size), ("num_depths", num_depths), ("num_views", num_views)):
         if v is not None:
             c[k] = v

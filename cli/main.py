@@ -124,7 +124,7 @@ def depth_options(f):
                      help="Network weights (default: the packaged checkpoint)."),
         click.option("--max-size", type=int, default=None,
                      help="Longest image side fed to the network (default: the preset's, 1600)."),
-        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default 192)."),
+        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: 96 for the network, 192 for the plane sweep)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",

@@ -305,6 +305,45 @@ def e2e(args) -> dict:
     return res
 
 
+def train_rate(args) -> dict:
+    """Training iterations per second (forward, loss, backward, RMSprop step) at a training
+    preset's crop, D (its fixed D, or the mean of its depth choices), views and batch size, on
+    random inputs (the data loader is not timed)."""
+    import torch
+
+    from cider_pipeline.model import CIDER, PRESETS, cider_loss
+    from cider_pipeline.train.loop import confs
+
+    c = confs[args.preset]
+    D = c["num_depths"] if not c.get("depth_choices") else int(round(sum(c["depth_choices"]) / len(c["depth_choices"])))
+    w, h = c["crop"]
+    torch.manual_seed(0)
+    model = CIDER(PRESETS["cider"]).train()
+    opt = torch.optim.RMSprop(model.parameters(), lr=1e-3)
+    images, K, R, t, dmin, dmax = synthetic_input(w, h, c["num_views"])
+    B = c["batch_size"]
+    images, K, R, t = (x.expand(B, *x.shape[1:]).contiguous() for x in (images, K, R, t))
+    dmin, dmax = dmin.expand(B), dmax.expand(B)
+    gt = torch.full((B, h // 4, w // 4), 3.0)
+    times = []
+    for i in range(args.iterations + 1):
+        t0 = time.perf_counter()
+        out = model(images, K, R, t, dmin, dmax, D)
+        loss, _ = cider_loss(out["depths"], gt, gt > 0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i:  # the first is a warm-up
+            times.append(time.perf_counter() - t0)
+    res = {"preset": args.preset, "crop": [w, h], "num_depths": D, "batch_size": B, "views": c["num_views"],
+           "seconds_per_iteration": sorted(times)[len(times) // 2], "all_seconds": times,
+           "threads": torch.get_num_threads(),
+           "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    res["iterations_per_second"] = 1.0 / res["seconds_per_iteration"]
+    print(json.dumps(res))
+    return res
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -343,6 +382,10 @@ def main(argv=None) -> None:
     e.add_argument("--num-depths", type=int, default=None)
     e.add_argument("--out-dir", default="bench/speed_e2e")
     e.add_argument("--out", default=None)
+    tr = sub.add_parser("train", help="training iterations per second at a training preset")
+    tr.add_argument("--preset", default="paper", help="train/loop.py preset (paper = `cider train`'s default)")
+    tr.add_argument("--iterations", type=int, default=3)
+    tr.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.cmd == "_child":
         print(json.dumps(child(args)))
@@ -356,6 +399,8 @@ def main(argv=None) -> None:
         res = sfm_stages(args)
     elif args.cmd == "e2e":
         res = e2e(args)
+    elif args.cmd == "train":
+        res = train_rate(args)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=1))

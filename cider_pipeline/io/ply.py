@@ -1,10 +1,12 @@
 """Point clouds as binary PLY: xyz float32, normals float32, rgb uint8.
 
-What :func:`write_ply` writes (open3d's tensor writer, checked against open3d 0.20)::
+What :func:`write_ply` writes (the layout of open3d's tensor writer, checked against open3d 0.20;
+written directly with numpy, since importing open3d alone takes 1-3 s, more than fusing a small
+scene)::
 
     ply
     format binary_little_endian 1.0
-    comment Created by Open3D
+    comment Created by cider
     element vertex N
     property float x
     property float y
@@ -19,9 +21,8 @@ What :func:`write_ply` writes (open3d's tensor writer, checked against open3d 0.
     <N records of 27 bytes>
 
 This is what MeshLab, CloudCompare, COLMAP and the DTU/Tanks-and-Temples evaluation scripts
-read.  open3d refuses to write a cloud of 0 points, so an empty cloud is written here with the
-same header and ``element vertex 0`` (still a valid PLY); :func:`read_ply` reads it back as
-empty arrays.
+read.  An empty cloud has ``element vertex 0`` (still a valid PLY); :func:`read_ply` reads it
+back as empty arrays.
 """
 from __future__ import annotations
 
@@ -59,8 +60,6 @@ def write_ply(path, points, colors=None, normals=None) -> None:
     ``colors`` (N, 3) as uint8 RGB (given as uint8; mid grey when None).  Colours are never
     rescaled: uint8 in, the same uint8 in the file.
     """
-    import open3d as o3d
-
     points = _as_n3(points, np.float32, "points", None)
     n = points.shape[0]
     if colors is None:
@@ -70,17 +69,15 @@ def write_ply(path, points, colors=None, normals=None) -> None:
     colors = _as_n3(colors, np.uint8, "colors", n)
     normals = np.zeros((n, 3), np.float32) if normals is None else _as_n3(normals, np.float32, "normals", n)
 
+    rec = np.empty(n, dtype=[("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
+    rec["p"] = points
+    rec["n"] = normals
+    rec["c"] = colors
     path = Path(path)
     with atomic_path(path, suffix=".ply") as tmp:
-        if n == 0:
-            Path(tmp).write_bytes(_EMPTY_HEADER.encode("ascii"))
-            return
-        pc = o3d.t.geometry.PointCloud()
-        pc.point.positions = o3d.core.Tensor(points)
-        pc.point.normals = o3d.core.Tensor(normals)
-        pc.point.colors = o3d.core.Tensor(colors)
-        if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False, compressed=False):
-            raise CiderError(f"{path}: cannot write PLY")
+        with open(tmp, "wb") as f:
+            f.write(_EMPTY_HEADER.replace("element vertex 0", f"element vertex {n}").encode("ascii"))
+            f.write(rec.tobytes())
 
 
 def _vertex_count(path: Path) -> int | None:

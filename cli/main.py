@@ -104,7 +104,7 @@ def sfm_options(f):
                      show_default=True, help="SfM preset (feature image size, feature count, matcher)."),
         click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "spatial"]),
                      default="auto", show_default=True,
-                     help="Feature matching: auto = the preset's choice (exhaustive for small sets)."),
+                     help="Feature matching: auto = the preset's (exhaustive) up to 100 images, sequential above."),
         click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
                      show_default=True, help="COLMAP incremental or global mapping."),
         click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
@@ -138,13 +138,16 @@ def depth_options(f):
                           "wrote them, else the packaged checkpoint)."),
         click.option("--max-size", type=int, default=None,
                      help="Longest image side fed to the network (default: the preset's, 1600)."),
-        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default 192)."),
+        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: 96 for the network, 192 for the plane sweep)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
         click.option("--no-adapted", is_flag=True,
                      help="Ignore the workspace's adapted weights (OUT/adapt/cider.pt from `cider adapt`)."),
+        click.option("--max-memory", default=None,
+                     help="Memory budget of the network, e.g. 8G (default: what the machine has free); "
+                          "larger views run in overlapping tiles with the same result."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -189,7 +192,8 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"))
+                      device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"),
+                      max_memory=o.get("max_memory"))
 
 
 def _run_fuse(out, o, overwrite, output=None):

@@ -1,0 +1,410 @@
+"""Speed and memory: network inference, fusion against COLMAP's, SfM stages, end to end.
+
+    python benchmarks/speed.py inference --out bench/speed_inference.json
+    python benchmarks/speed.py inference --sizes 640x480 --depths 96 --models base,cider   # a quick run
+    python benchmarks/speed.py fusion WS --gt GT [--images IMAGES --masks MASKS]
+    python benchmarks/speed.py sfm --out bench/speed_sfm.json
+    python benchmarks/speed.py e2e --out bench/speed_e2e.json
+
+``inference``: for each model preset x size x D (N views, random weights, ``for_inference``
+applied) one child process builds the network and random inputs, runs a warm-up forward at a
+small size, then one timed forward (``--repeats`` for more).  Reported per run: wall time of the
+forward, the child's peak RSS (``ru_maxrss``) and its RSS just before the timed forward
+("base"), so ``peak - base`` is the forward's own working memory; each as a ratio to the Base
+model of the same size and D measured in the same invocation.  FLOPs of the forward are counted
+from the layer shapes of the timed forward (forward hooks on every convolution: 2 x MACs; the
+cost volume, softmax and regression are not counted, so the rate is a lower bound), and the
+achieved rate is given as a share of a large float32 matrix product's rate measured in the same
+invocation with the same threads.  On a GPU, peak memory is ``torch.cuda.max_memory_allocated``.
+
+Timings on the project machine are 2-core CPU figures on a shared machine: compare ratios
+within one invocation.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+MODELS = ("base", "agc", "agc-idr", "cider")
+SIZES = ("1600x1200", "1920x1056")
+DEPTHS = (192, 256)
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def synthetic_input(width: int, height: int, num_views: int, seed: int = 0):
+    """Random images and a row of cameras looking at a scene 2..6 units away (float32, CPU)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(1, num_views, 3, height, width, generator=g)
+    f = 0.8 * width
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]]).expand(1, num_views, 3, 3).clone()
+    R = torch.eye(3).expand(1, num_views, 3, 3).clone()
+    t = torch.zeros(1, num_views, 3)
+    for i in range(1, num_views):
+        t[0, i, 0] = 0.15 * ((i + 1) // 2) * (1 if i % 2 else -1)
+    return images, K, R, t, torch.tensor([2.0]), torch.tensor([6.0])
+
+
+def conv_flops(model, fn):
+    """Run ``fn()`` with hooks counting 2 x multiply-adds of every conv; returns (result, flops)."""
+    from torch import nn
+
+    total = [0]
+
+    def hook(m, inp, out):
+        k = 1
+        for s in m.kernel_size:
+            k *= s
+        if isinstance(m, (nn.ConvTranspose3d, nn.ConvTranspose2d)):
+            n = inp[0].numel() // inp[0].shape[1]          # every input voxel scatters k x Cout
+            total[0] += 2 * n * k * m.in_channels * m.out_channels // m.groups
+        else:
+            n = out.numel() // out.shape[1]
+            total[0] += 2 * n * k * m.in_channels * m.out_channels // m.groups
+
+    hs = [m.register_forward_hook(hook) for m in model.modules()
+          if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d, nn.ConvTranspose2d))]
+    try:
+        res = fn()
+    finally:
+        for h in hs:
+            h.remove()
+    return res, total[0]
+
+
+def child(args) -> dict:
+    """One measurement (runs in its own process)."""
+    import torch
+
+    from cider_pipeline.model import CIDER, PRESETS
+    from cider_pipeline.model.optimize import for_inference
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dev = torch.device(args.device)
+    torch.manual_seed(0)
+    model = CIDER(PRESETS[args.model])
+    model = for_inference(model.eval(), channels_last_3d=not args.no_channels_last).to(dev)
+    w, h = (int(x) for x in args.size.split("x"))
+
+    def run(inp, D):
+        images, K, R, t, dmin, dmax = (x.to(dev) for x in inp)
+        with torch.inference_mode():
+            out = model(images, K, R, t, dmin, dmax, D)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        return out
+
+    run(synthetic_input(160, 128, args.views), 16)          # warm-up: oneDNN primitives, allocator
+    inp = synthetic_input(w, h, args.views)
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    base_rss = _rss_bytes()
+    times = []
+    flops = 0
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        if r == 0:
+            _, flops = conv_flops(model, lambda: run(inp, args.num_depths))
+        else:
+            run(inp, args.num_depths)
+        times.append(time.perf_counter() - t0)
+    res = {"model": args.model, "size": args.size, "num_depths": args.num_depths, "views": args.views,
+           "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
+           "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+           "conv_flops": flops, "channels_last": not args.no_channels_last}
+    res["forward_rss"] = res["peak_rss"] - base_rss
+    if dev.type == "cuda":
+        res["peak_gpu"] = torch.cuda.max_memory_allocated()
+        res["forward_gpu"] = res["peak_gpu"] - base
+    res["gflops"] = flops / res["seconds"] / 1e9
+    return res
+
+
+def matmul_rate(n: int = 4096, device: str = "cpu", threads: int = 0, repeats: int = 3) -> float:
+    """GFLOP/s of an n x n float32 matrix product (best of ``repeats``)."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    a = torch.randn(n, n, device=dev)
+    b = torch.randn(n, n, device=dev)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
+
+
+def run_child(model, size, D, args) -> dict:
+    cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
+           "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
+           "--threads", str(args.threads)]
+    if args.no_channels_last:
+        cmd.append("--no-channels-last")
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        tail = (p.stderr or "").strip().splitlines()[-3:]
+        return {"model": model, "size": size, "num_depths": D, "error": " | ".join(tail) or f"rc {p.returncode}"}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def inference(args) -> dict:
+    models = args.models.split(",")
+    sizes = args.sizes.split(",")
+    depths = [int(d) for d in args.depths.split(",")]
+    rate0 = matmul_rate(device=args.device, threads=args.threads)
+    rows = []
+    for size in sizes:
+        for D in depths:
+            group = []
+            for m in models:
+                r = run_child(m, size, D, args)
+                group.append(r)
+                print(json.dumps(r), file=sys.stderr, flush=True)
+            base = next((r for r in group if r["model"] == "base" and "error" not in r), None)
+            for r in group:
+                if base is not None and "error" not in r:
+                    r["time_vs_base"] = r["seconds"] / base["seconds"]
+                    r["peak_vs_base"] = r["peak_rss"] / base["peak_rss"]
+                    r["forward_vs_base"] = r["forward_rss"] / base["forward_rss"]
+            rows += group
+    rate1 = matmul_rate(device=args.device, threads=args.threads)
+    rate = (rate0 + rate1) / 2
+    for r in rows:
+        if "gflops" in r:
+            r["share_of_matmul"] = r["gflops"] / rate
+    return {"matmul_gflops": rate, "matmul_gflops_before_after": [rate0, rate1], "rows": rows,
+            "views": args.views, "device": args.device}
+
+
+def print_inference(res: dict) -> None:
+    gb = 1024 ** 3
+    print(f"float32 matmul 4096^2: {res['matmul_gflops']:.1f} GFLOP/s "
+          f"(before {res['matmul_gflops_before_after'][0]:.1f}, after {res['matmul_gflops_before_after'][1]:.1f})")
+    print("| model | size | D | N | time s | x Base | peak RSS GiB | x Base | forward GiB | x Base | "
+          "conv GFLOP | GFLOP/s | share of matmul |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in res["rows"]:
+        if "error" in r:
+            print(f"| {r['model']} | {r['size']} | {r['num_depths']} | | error: {r['error'][:80]} |||||||||")
+            continue
+        def ratio(k):
+            return f"{r[k]:.2f}" if k in r else "-"
+        print(f"| {r['model']} | {r['size']} | {r['num_depths']} | {r['views']} | {r['seconds']:.1f} | "
+              f"{ratio('time_vs_base')} | {r['peak_rss'] / gb:.2f} | {ratio('peak_vs_base')} | "
+              f"{r['forward_rss'] / gb:.2f} | {ratio('forward_vs_base')} | {r['conv_flops'] / 1e9:.0f} | "
+              f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % |")
+
+
+def _eval_cloud(ply, ws, gt, images, masks):
+    from cider_pipeline import evaluate
+
+    r = evaluate.main_cloud(ply, gt, workspace=ws, image_dir=images, mask_dir=masks, progress=False)
+    keep = ("precision", "recall", "fscore", "f_score", "hull_precision", "num_points", "threshold")
+    return {k: r[k] for k in keep if k in r}
+
+
+def fusion(args) -> dict:
+    """Our fuser against pycolmap.stereo_fusion on the same workspace's depth maps."""
+    import pycolmap
+
+    from cider_pipeline import fuse
+
+    ws = Path(args.workspace)
+    ours_ply = Path(args.out_dir) / "ours.ply"
+    colmap_ply = Path(args.out_dir) / "colmap.ply"
+    ours_ply.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    s = fuse.main(ws, output=ours_ply, overwrite=True, progress=False)
+    t_ours = time.perf_counter() - t0
+    o = pycolmap.StereoFusionOptions()
+    o.min_num_pixels = s["settings"]["min_views"]       # the same consistency rules where COLMAP has them
+    o.max_reproj_error = s["settings"]["max_reproj_error"]
+    o.max_depth_error = s["settings"]["max_rel_depth_diff"]
+    t0 = time.perf_counter()
+    rec = pycolmap.stereo_fusion(colmap_ply, ws, input_type="geometric", options=o, output_type="ply")
+    t_colmap = time.perf_counter() - t0
+    res = {"workspace": str(ws), "ours": {"seconds": t_ours, "points": s["num_points"]},
+           "colmap": {"seconds": t_colmap, "points": rec.num_points3D(),
+                      "options": {"min_num_pixels": o.min_num_pixels, "max_reproj_error": o.max_reproj_error,
+                                  "max_depth_error": o.max_depth_error, "max_normal_error": o.max_normal_error}}}
+    res["time_ratio_colmap_over_ours"] = t_colmap / t_ours
+    if args.gt:
+        res["ours"]["eval"] = _eval_cloud(ours_ply, ws, args.gt, args.images, args.masks)
+        res["colmap"]["eval"] = _eval_cloud(colmap_ply, ws, args.gt, args.images, args.masks)
+    print(json.dumps(res, indent=1))
+    return res
+
+
+def sfm_stages(args) -> dict:
+    from cider_pipeline import sfm
+
+    data = REPO.parent / "shared" / "data"
+    sets = {"dtu_scan37": data / "dtu_scan37" / "images", "fountain-P11": data / "fountain-P11" / "images",
+            "templeSparseRing": REPO / "examples" / "templeSparseRing" / "images"}
+    res = {}
+    for name in args.sets.split(","):
+        out = Path(args.out_dir) / name
+        t0 = time.perf_counter()
+        s = sfm.main(sets[name], out, args.preset, overwrite=True, progress=False)
+        res[name] = {"seconds": time.perf_counter() - t0, "registered": s.get("registered"),
+                     "images": s.get("images"), "stage_times": s.get("stage_times")}
+        print(name, json.dumps(res[name]), flush=True)
+    return res
+
+
+def e2e(args) -> dict:
+    """`cider reconstruct` of the bundled example, seconds per stage (from its summaries)."""
+    import shutil
+
+    from cider_pipeline import depth, fuse, sfm
+
+    out = Path(args.out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    photos = REPO / "examples" / "templeSparseRing" / "images"
+    t = {}
+    t0 = time.perf_counter()
+    s = sfm.main(photos, out, "default", progress=False)
+    t["sfm"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    d = depth.main(out, "default", num_depths=args.num_depths, progress=False)
+    t["depth"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    f = fuse.main(out, progress=False)
+    t["fuse"] = time.perf_counter() - t0
+    res = {"seconds": t, "total": sum(t.values()), "registered": s.get("registered"),
+           "views_with_depth": d["computed"] + d["skipped"], "num_depths": d["num_depths"],
+           "points": f["num_points"]}
+    print(json.dumps(res, indent=1))
+    return res
+
+
+def train_rate(args) -> dict:
+    """Training iterations per second (forward, loss, backward, RMSprop step) at a training
+    preset's crop, D (its fixed D, or the mean of its depth choices), views and batch size, on
+    random inputs (the data loader is not timed)."""
+    import torch
+
+    from cider_pipeline.model import CIDER, PRESETS, cider_loss
+    from cider_pipeline.train.loop import confs
+
+    c = confs[args.preset]
+    D = c["num_depths"] if not c.get("depth_choices") else int(round(sum(c["depth_choices"]) / len(c["depth_choices"])))
+    w, h = c["crop"]
+    torch.manual_seed(0)
+    model = CIDER(PRESETS["cider"]).train()
+    opt = torch.optim.RMSprop(model.parameters(), lr=1e-3)
+    images, K, R, t, dmin, dmax = synthetic_input(w, h, c["num_views"])
+    B = c["batch_size"]
+    images, K, R, t = (x.expand(B, *x.shape[1:]).contiguous() for x in (images, K, R, t))
+    dmin, dmax = dmin.expand(B), dmax.expand(B)
+    gt = torch.full((B, h // 4, w // 4), 3.0)
+    times = []
+    for i in range(args.iterations + 1):
+        t0 = time.perf_counter()
+        out = model(images, K, R, t, dmin, dmax, D)
+        loss, _ = cider_loss(out["depths"], gt, gt > 0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i:  # the first is a warm-up
+            times.append(time.perf_counter() - t0)
+    res = {"preset": args.preset, "crop": [w, h], "num_depths": D, "batch_size": B, "views": c["num_views"],
+           "seconds_per_iteration": sorted(times)[len(times) // 2], "all_seconds": times,
+           "threads": torch.get_num_threads(),
+           "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    res["iterations_per_second"] = 1.0 / res["seconds_per_iteration"]
+    print(json.dumps(res))
+    return res
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("inference", help="network time / memory / FLOP rate per model, size and D")
+    a.add_argument("--models", default=",".join(MODELS))
+    a.add_argument("--sizes", default=",".join(SIZES), help="comma-separated WxH (multiples of 4)")
+    a.add_argument("--depths", default=",".join(str(d) for d in DEPTHS))
+    a.add_argument("--views", type=int, default=5)
+    a.add_argument("--repeats", type=int, default=1)
+    a.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    a.add_argument("--device", default="cpu")
+    a.add_argument("--no-channels-last", action="store_true")
+    a.add_argument("--out", default=None, help="JSON output path")
+    c = sub.add_parser("_child")
+    c.add_argument("--model")
+    c.add_argument("--size")
+    c.add_argument("--num-depths", type=int)
+    c.add_argument("--views", type=int)
+    c.add_argument("--repeats", type=int, default=1)
+    c.add_argument("--threads", type=int, default=0)
+    c.add_argument("--device", default="cpu")
+    c.add_argument("--no-channels-last", action="store_true")
+    f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
+    f.add_argument("workspace")
+    f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")
+    f.add_argument("--images", default=None)
+    f.add_argument("--masks", default=None)
+    f.add_argument("--out-dir", default="bench/speed_fusion")
+    f.add_argument("--out", default=None)
+    s_ = sub.add_parser("sfm", help="SfM stage times")
+    s_.add_argument("--sets", default="dtu_scan37,fountain-P11")
+    s_.add_argument("--preset", default="default")
+    s_.add_argument("--out-dir", default="bench/speed_sfm")
+    s_.add_argument("--out", default=None)
+    e = sub.add_parser("e2e", help="cider reconstruct of the bundled example, per stage")
+    e.add_argument("--num-depths", type=int, default=None)
+    e.add_argument("--out-dir", default="bench/speed_e2e")
+    e.add_argument("--out", default=None)
+    tr = sub.add_parser("train", help="training iterations per second at a training preset")
+    tr.add_argument("--preset", default="paper", help="train/loop.py preset (paper = `cider train`'s default)")
+    tr.add_argument("--iterations", type=int, default=3)
+    tr.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    if args.cmd == "_child":
+        print(json.dumps(child(args)))
+        return
+    if args.cmd == "inference":
+        res = inference(args)
+        print_inference(res)
+    elif args.cmd == "fusion":
+        res = fusion(args)
+    elif args.cmd == "sfm":
+        res = sfm_stages(args)
+    elif args.cmd == "e2e":
+        res = e2e(args)
+    elif args.cmd == "train":
+        res = train_rate(args)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -270,6 +270,29 @@ def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int],
     return settings_hash(parts)
 
 
+def _deterministic(fn):
+    """Run ``fn`` with torch's deterministic kernels, restoring the caller's setting after.
+
+    Process-wide, the setting made later training in the same process (tests, benchmarks,
+    `cider adapt` after `cider depth`) about 1.7 x slower on the CPU.
+    """
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        prev = torch.are_deterministic_algorithms_enabled()
+        prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        prev_bench = torch.backends.cudnn.benchmark
+        deterministic_torch()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
+            torch.backends.cudnn.benchmark = prev_bench
+    return wrapper
+
+
+@_deterministic
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
          device: str = "auto", overwrite: bool = False, progress: bool = True,
@@ -304,7 +327,6 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     if c["max_size"] < 32:
         raise CiderError("--max-size must be at least 32")
     root = Path(workspace_dir)
-    deterministic_torch()
     views = ws.load_views(root, c["num_depths"])
     by_index = {v.index: v for v in views}
     dev = pick_device(device)

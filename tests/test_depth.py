@@ -132,3 +132,13 @@ def test_memory_budget_tiles_and_matches_untiled(tmp_path):
         depth.main(root, num_depths=11, num_views=3, max_size=512, progress=False, max_memory="2M")
     assert "--max-size" in str(e.value)
     assert depth.parse_memory("1.5G") == int(1.5 * 2 ** 30) and depth.parse_memory("500MiB") == 500 * 2 ** 20
+
+
+def test_depth_restores_the_callers_determinism_setting(tiny_workspace):
+    import torch
+
+    from cider_pipeline import depth
+
+    assert not torch.are_deterministic_algorithms_enabled()
+    depth.main(tiny_workspace, method="planesweep", max_size=64, num_depths=8, num_views=2, progress=False)
+    assert not torch.are_deterministic_algorithms_enabled()  # training later in the process stays fast

@@ -14,10 +14,10 @@ Guard rails:
 * a validation split of the views (``val_fraction``, fixed crops) is scored by the
   photometric loss of the last head before training and every ``val_every`` iterations;
   training stops early after ``patience`` validations without improvement;
-* the weights with the best validation score are written only when that score beats the
-  starting weights' and, where the held-out views have SfM keypoints, their relative depth
-  error at the keypoints is not higher than the start's; otherwise no adapted weights are
-  written and depth keeps the start.  (On synthetic scenes with weak textures we saw the
+* the weights with the best validation score among those whose relative depth error at the
+  held-out views' SfM keypoints (where there are any) is not higher than the start's are
+  written, and only when that score beats the starting weights'; otherwise no adapted
+  weights are written and depth keeps the start.  (On synthetic scenes with weak textures we saw the
   photometric loss fall below that of the true depth while depth drifted by 2-3 %: the
   photometric score alone is not a safe guard.)
 
@@ -350,6 +350,8 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     val_samples = data.validation_samples(val_views, c["val_crops"], seed)
     it, bad, best_state = 0, 0, None
     initial = best = None
+    best_seen = float("inf")      # the lowest photometric loss seen (early stopping)
+    rejected = False              # a lower loss was seen but its keypoint error was higher
     if state_path.exists() and not overwrite:
         try:
             st = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -360,12 +362,26 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
             opt.load_state_dict(st["optimizer"])
             it, bad = int(st["iteration"]), int(st["bad"])
             initial, best = st["initial_val"], st["best_val"]
+            best_seen, rejected = float(st["best_seen"]), bool(st["rejected"])
             best_state = st["best_model"]
             logger.info("adapt: resuming at iteration %d", it)
     if initial is None:
         initial = validate(model, val_samples, c, dev)
         best = initial
+        best_seen = initial["photometric"]
         best_state = copy.deepcopy(model.state_dict())
+    kb = initial.get("keypoint_rel_error")
+
+    def admissible(v):  # not worse than the start at the held-out SfM keypoints
+        return kb is None or v.get("keypoint_rel_error") is None or v["keypoint_rel_error"] <= kb
+
+    def consider(v):
+        nonlocal best, best_state, rejected
+        if v["photometric"] < best["photometric"]:
+            if admissible(v):
+                best, best_state = v, copy.deepcopy(model.state_dict())
+            else:
+                rejected = True
     adir.mkdir(parents=True, exist_ok=True)
     log = open(adir / "log.jsonl", "a")
     log.write(json.dumps({"iter": it, "val": best if it else initial, "start": it == 0}) + "\n")
@@ -380,7 +396,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         with atomic_path(state_path) as tmp:
             torch.save({"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "iteration": it, "bad": bad, "initial_val": initial, "best_val": best,
-                        "best_model": best_state}, tmp)
+                        "best_seen": best_seen, "rejected": rejected, "best_model": best_state}, tmp)
 
     ema = None
     while it < c["iterations"]:
@@ -414,9 +430,9 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
             v = validate(model, val_samples, c, dev)
             log.write(json.dumps({"iter": it, "val": v}) + "\n")
             log.flush()
-            if v["photometric"] < best["photometric"]:
-                best, bad = v, 0
-                best_state = copy.deepcopy(model.state_dict())
+            consider(v)
+            if v["photometric"] < best_seen:
+                best_seen, bad = v["photometric"], 0
             else:
                 bad += 1
             save_state()
@@ -425,19 +441,16 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
                 break
         if c["max_minutes"] is not None and time.time() - t0 > 60 * c["max_minutes"]:
             stopped = "time limit"
-            v = validate(model, val_samples, c, dev)
-            if v["photometric"] < best["photometric"]:
-                best, best_state = v, copy.deepcopy(model.state_dict())
+            consider(validate(model, val_samples, c, dev))
             break
     bar.close()
     log.close()
     improved = best["photometric"] < initial["photometric"] * (1 - c["min_improvement"])
-    kb, ka = initial.get("keypoint_rel_error"), best.get("keypoint_rel_error")
-    if improved and kb is not None and ka is not None and ka > kb:
+    if rejected:
         # photometric consistency can improve while depth gets worse (weak texture lets
         # depth drift); the held-out views' SfM keypoints are an independent check
-        improved = False
-        stopped += "; the held-out keypoint error rose"
+        stopped += ("; lower-loss weights whose held-out keypoint error rose were passed over"
+                    if improved else "; the held-out keypoint error rose")
     result = {"iterations": it, "stopped": stopped, "val_before": initial, "val_after": best,
               "kept_original": not improved, "seconds": time.time() - t0,
               "train_views": len(train_views), "val_views": len(val_views),

@@ -219,13 +219,21 @@ def test_cli_adapt_reports_and_fails_cleanly(tmp_path, scene_ws):
 
 def test_guard_rail_keeps_the_start_when_held_out_keypoints_get_worse(scene_ws, monkeypatch):
     root, _ = scene_ws
+    conf = dict(adapt.confs["fast"], val_every=1, patience=10)
+    monkeypatch.setitem(adapt.confs, "fast", conf)
     scores = iter([{"photometric": 0.2, "keypoint_rel_error": 0.01}] +
                   [{"photometric": 0.1, "keypoint_rel_error": 0.02}] * 10)
     monkeypatch.setattr(adapt, "validate", lambda *a, **k: next(scores))
     r = adapt.main(root, "fast", **_quick(iterations=2))
-    assert r["val_after"]["photometric"] < r["val_before"]["photometric"]  # photometric alone would accept
-    assert r["kept_original"] and "keypoint" in r["stopped"]
+    # the photometric loss alone would accept these weights
+    assert r["kept_original"] and "keypoint" in r["stopped"] and r["val_after"] == r["val_before"]
     assert not adapt.adapted_weights_path(root).exists()
+    # an earlier validation that is better on both counts is what gets written
+    scores = iter([{"photometric": 0.2, "keypoint_rel_error": 0.01}, {"photometric": 0.15, "keypoint_rel_error": 0.009},
+                   {"photometric": 0.1, "keypoint_rel_error": 0.02}])
+    r = adapt.main(root, "fast", overwrite=True, **_quick(iterations=2))
+    assert not r["kept_original"] and r["val_after"]["photometric"] == 0.15 and "passed over" in r["stopped"]
+    assert adapt.adapted_weights_path(root).exists()
 
 
 def test_calibration_term_ties_the_confidence_to_the_starting_network(scene_ws, monkeypatch):

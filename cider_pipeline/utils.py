@@ -68,7 +68,11 @@ def read_json(path):
 
 
 def file_fingerprint(path) -> str:
-    """A cheap fingerprint of a file: size, mtime and a hash of its first and last 64 KiB."""
+    """A cheap fingerprint of a file: its size and a hash of its first and last 64 KiB.
+
+    Not its modification time (a copy or a touch does not make a file stale), and not its
+    middle: an edit inside a file larger than 128 KiB that keeps its size goes unnoticed.
+    """
     path = Path(path)
     st = path.stat()
     h = hashlib.sha1(f"{st.st_size}".encode())

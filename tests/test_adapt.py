@@ -123,7 +123,8 @@ def test_adapt_repairs_a_deliberately_wrong_network(scene_ws, wrong_checkpoint):
     root, scene = scene_ws
     _depth(root, wrong_checkpoint)
     before = _within(root, scene)
-    r = adapt.main(root, "fast", checkpoint=wrong_checkpoint, **_quick(iterations=40))
+    # no calibration term: it would tie the confidence to the wrong start's
+    r = adapt.main(root, "fast", checkpoint=wrong_checkpoint, **_quick(iterations=40, calibration_weight=0.0))
     assert not r["kept_original"] and adapt.adapted_weights_path(root).exists()
     assert r["val_after"]["photometric"] < r["val_before"]["photometric"]
     s = _depth(root)  # the adapted weights are used by default

@@ -49,9 +49,12 @@ def install_sigterm_handler() -> None:
     """Make SIGTERM (``kill PID``, a job scheduler's stop) end a run like Ctrl-C does.
 
     It raises KeyboardInterrupt in the main thread, so the atomic writes delete their temporary
-    files, the workspace lock is released and the exit is 130 with the resume hint.
+    files, the workspace lock is released and the exit is 130 with the resume hint.  SIGINT
+    gets Python's own handler back too: a shell starts background jobs (``cider ... &``) with
+    SIGINT ignored, and Python keeps an inherited "ignore", so ``kill -INT`` would do nothing.
     """
     signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 _OS_HINTS = {

@@ -6,6 +6,7 @@ map is on disk, resume it and compare every file of the workspace with an uninte
 """
 import errno
 import hashlib
+import json
 import os
 import shutil
 import signal
@@ -105,9 +106,15 @@ def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, c
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     p = subprocess.Popen([sys.executable, "-m", "cli.main", "depth", str(ws), *map(str, DEPTH_ARGS)],
                          cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def recorded():  # views the depth record lists as finished (files written, then the record)
+        try:
+            return len(json.loads((ws / "records" / "depth.json").read_text()).get("views", {}))
+        except (OSError, ValueError):
+            return 0
+
     try:
         deadline = time.time() + 60
-        while not list((ws / "depth").glob("*_depth.pfm")) and p.poll() is None and time.time() < deadline:
+        while not recorded() and p.poll() is None and time.time() < deadline:
             time.sleep(0.005)
         p.send_signal(sig)
         _, err = p.communicate(timeout=60)
@@ -115,15 +122,16 @@ def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, c
         if p.poll() is None:
             p.kill()
     assert p.returncode == code, err
-    done = list((ws / "depth").glob("*_depth.pfm"))
-    assert 1 <= len(done) < 6, "the signal came after the stage had finished: make the views slower"
+    # a view whose files were written but not yet recorded when the signal came is not done
+    done = recorded()
+    assert 1 <= done < 6, "the signal came after the stage had finished: make the views slower"
     if sig != signal.SIGKILL:
         assert "interrupted; finished work is kept" in err and "Traceback" not in err
         assert temporary_files(ws) == [] and not (ws / LOCK_NAME).exists()
     # the next run resumes (the finished views are not computed again) ...
     code2, out = run("depth", ws, *DEPTH_ARGS)
     assert code2 == 0, out
-    assert f"{6 - len(done)} views computed, {len(done)} up to date" in out
+    assert f"{6 - done} views computed, {done} up to date" in out
     # ... to the very files of an uninterrupted run, with nothing left over
     assert snapshot(ws) == expected
     assert temporary_files(ws) == []

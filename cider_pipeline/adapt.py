@@ -258,6 +258,22 @@ def _forward(model, b: dict, D: int, dev, all_heads: bool):
                  b["depth_min"].to(dev), b["depth_max"].to(dev), D, all_heads=all_heads)
 
 
+def self_supervised_loss(model, b: dict, c: dict, num_depths: int, dev, w=None):
+    """Forward a sample of :meth:`AdaptData.sample` (all heads) and its self-supervised loss.
+
+    Returns ``(out, loss, terms)``; ``w`` defaults to the weights of settings ``c``.
+    Used by ``cider adapt`` and by the self-supervised batches of ``cider train``.
+    """
+    from .model.selfsup import selfsup_loss
+
+    out = _forward(model, b, num_depths, dev, all_heads=True)
+    uv = [u.to(dev) if u is not None else None for u in b["uv"]]
+    z = [x.to(dev) if x is not None else None for x in b["z"]]
+    loss, terms = selfsup_loss(out["depths"], b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
+                               b["t"].to(dev), w if w is not None else _weights(c), uv, z)
+    return out, loss, terms
+
+
 def validate(model, samples: list[dict], c: dict, dev) -> dict:
     """Mean photometric loss (last head) and keypoint error over the validation crops."""
     from .model.selfsup import photometric_loss, sparse_loss
@@ -305,7 +321,6 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
 
     from .depth import load_network, pick_device
     from .model.checkpoint import save_checkpoint
-    from .model.selfsup import selfsup_loss
     from .utils import atomic_path
 
     if conf not in confs:
@@ -403,11 +418,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         rng = np.random.default_rng([seed, it])
         ref = train_views[int(rng.integers(len(train_views)))]
         b = data.sample(ref, rng)
-        out = _forward(model, b, c["num_depths"], dev, all_heads=True)
-        uv = [u.to(dev) if u is not None else None for u in b["uv"]]
-        z = [x.to(dev) if x is not None else None for x in b["z"]]
-        loss, terms = selfsup_loss(out["depths"], b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
-                                   b["t"].to(dev), w, uv, z)
+        out, loss, terms = self_supervised_loss(model, b, c, c["num_depths"], dev, w)
         if teacher is not None:
             with torch.inference_mode():
                 conf0 = _forward(teacher, b, c["num_depths"], dev, all_heads=False)["confidence"]

@@ -48,3 +48,20 @@ def tiny_workspace(tmp_path):
     ws = tmp_path / "ws"
     write_workspace_from_cameras(ws, paths, cams, pts, vis)
     return ws
+
+
+def run(*args):
+    """Invoke the CLI in-process: (exit code, output)."""
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    r = CliRunner().invoke(cli, [str(a) for a in args])
+    return r.exit_code, r.output
+
+
+def one_line_error(out):
+    """The single 'error:' line of a CLI output (asserting there is exactly one and no traceback)."""
+    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in out, out
+    return lines[0]

@@ -17,15 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from cli.main import cli
 from cider_pipeline import depth, sfm, workspace
 from cider_pipeline.io import mvsnet
 from cider_pipeline.io.images import write_image
 from cider_pipeline.lock import LOCK_NAME
 
-from conftest import ring_cameras
+from conftest import one_line_error, ring_cameras, run
 
 REPO = Path(__file__).resolve().parents[1]
 # planesweep: bit-identical whatever the thread count (the network's last bits depend on it)
@@ -64,15 +62,6 @@ def temporary_files(root):
     return [p for p in Path(root).rglob(".*") if ".tmp" in p.name or p.name.startswith((".staging-", ".run-"))]
 
 
-def run(*args):
-    r = CliRunner().invoke(cli, [str(a) for a in args])
-    return r.exit_code, r.output
-
-
-def one_line_error(out):
-    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in out, out
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

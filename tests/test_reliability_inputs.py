@@ -13,13 +13,11 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from cli.main import cli
 from cider_pipeline import sfm, workspace
 from cider_pipeline.io.images import needs_normalising, read_image, write_image
 
-from conftest import EXAMPLE
+from conftest import EXAMPLE, one_line_error, run
 
 TEMPLE6 = [f"templeSR{i:04d}.png" for i in range(6, 12)]  # six neighbouring views that register
 
@@ -53,15 +51,6 @@ def palette_png(index, palette):
             + chunk(b"IEND", b""))
 
 
-def run(*args):
-    r = CliRunner().invoke(cli, [str(a) for a in args])
-    return r.exit_code, r.output
-
-
-def one_line_error(out):
-    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in out, out
-    return lines[0]
 
 
 @pytest.fixture

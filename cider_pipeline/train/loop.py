@@ -133,21 +133,14 @@ def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: 
 
 def _self_supervised_loss(model, real: list, seed: int, it: int, num_depths: int, dev):
     """The self-supervised loss on a crop of a real workspace view (chosen from seed and iteration)."""
-    from ..model.selfsup import SelfSupWeights, selfsup_loss
+    from ..adapt import self_supervised_loss
 
     rng = np.random.default_rng([seed, it, 1])
     data = real[int(rng.integers(len(real)))]
     views = sorted(data.usable)
     b = data.sample(views[int(rng.integers(len(views)))], rng)
-    out = model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
-                b["depth_min"].to(dev), b["depth_max"].to(dev), num_depths, all_heads=True)
-    ac = data.c
-    w = SelfSupWeights(ssim_alpha=ac["ssim_alpha"], gradient=ac["gradient"], best_k=ac["best_k"],
-                       smoothness=ac["smoothness"], sparse=ac["sparse"])
-    uv = [u.to(dev) if u is not None else None for u in b["uv"]]
-    z = [x.to(dev) if x is not None else None for x in b["z"]]
-    return selfsup_loss(out["depths"], b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
-                        b["t"].to(dev), w, uv, z)
+    _, loss, terms = self_supervised_loss(model, b, data.c, num_depths, dev)
+    return loss, terms
 
 
 def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: int | None = None,

@@ -7,9 +7,15 @@ For a DTU workspace with depth maps (e.g. bench/quality/dtu_scan37/cider from be
    silhouettes (edge fattening of 1/4-resolution depth, or table right beside the object), not floaters;
 2. the same fusion with extra per-pixel filters, to see whether cheap filtering recovers the precision:
    a texture filter (local grey-level std at the depth map's resolution) and a depth-edge filter (the
-   relative depth range in a window).
+   relative depth range in a window);
+3. fusion with the object masks (`cider fuse --masks`): the old nearest-neighbour downsampling of the
+   masks against :func:`cider_pipeline.fuse.read_mask` (a depth pixel only when its whole footprint is object);
+4. with ``--reference`` (the sparse reference of benchmarks/quality.py, SfM points triangulated with the GT
+   cameras): the same test on those points that lie on the object (inside the masks in most views), the
+   ceiling that accurate points reach against these masks.
 
-    python benchmarks/hull_halo.py bench/quality/dtu_scan37/cider --out bench/hull_halo.json
+    python benchmarks/hull_halo.py bench/quality/dtu_scan37/cider --reference bench/quality/dtu_scan37/reference.npz \
+        --out bench/hull_halo.json
 """
 from __future__ import annotations
 
@@ -52,13 +58,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("workspace", type=Path)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--reference", type=Path, default=None, help="quality.py's reference.npz of the set")
     args = ap.parse_args(argv)
     gt = read_gt_cameras(DTU / "cameras.npz", DTU / "images")
     masks = read_dtu_masks(DTU / "mask")
     root = args.workspace
     views = ws.load_views(root)
     pos = {v.index: i for i, v in enumerate(views)}
-    depths, confs, cams, cols, srcs = [], [], [], [], []
+    depths, confs, cams, cols, srcs, mask_near, mask_whole = [], [], [], [], [], [], []
     for v in views:
         p = ws.depth_paths(root, v.index)
         d, c = read_pfm(p["depth"]), read_pfm(p["conf"])
@@ -69,13 +76,16 @@ def main(argv=None):
         cams.append(cam)
         cols.append(fuse.colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
         srcs.append([pos[s] for s, _ in v.sources if s in pos][:fuse.confs["default"]["num_sources"]])
+        m = masks[int(Path(v.name).stem)].astype(np.uint8)
+        mask_near.append(cv2.resize(m, (d.shape[1], d.shape[0]), interpolation=cv2.INTER_NEAREST) > 0)
+        mask_whole.append(fuse.read_mask(DTU / "mask" / f"{int(Path(v.name).stem):03d}.png", v.camera, cam))
 
     def fused(masks_=None):
         return fuse.fuse_views(depths, confs, cams, cols, srcs, masks=masks_).points
 
     base = fused()
     rows = [{"filter": "none", "dilate_px": r, "points": len(base), **hull(base, gt, masks, r)}
-            for r in (0, 4, 8, 16, 32)]
+            for r in (0, 1, 2, 4, 8, 16, 32)]
     for win, t in ((5, 2.0), (5, 4.0), (5, 8.0)):
         tm = []
         for c in cols:
@@ -95,6 +105,16 @@ def main(argv=None):
         P = fused(tm)
         rows.append({"filter": f"depth range < {t} ({win}x{win})", "dilate_px": 0, "points": len(P),
                      **hull(P, gt, masks)})
+    for label, ml in (("fused with the masks, nearest downsampling", mask_near),
+                      ("fused with the masks, whole footprint (fuse.read_mask)", mask_whole)):
+        P = fused(ml)
+        rows += [{"filter": label, "dilate_px": r, "points": len(P), **hull(P, gt, masks, r)} for r in (0, 1, 2)]
+    if args.reference is not None:
+        P = np.load(args.reference)["points"]
+        n_img, n_mask = hull_counts(P, [(cam, masks[int(Path(n).stem)]) for n, cam in gt.items()])
+        P = P[2 * n_mask > n_img]
+        rows += [{"filter": "reference SfM points on the object (GT cameras)", "dilate_px": r, "points": len(P),
+                  **hull(P, gt, masks, r)} for r in (0, 1, 2)]
     print("| filter | masks dilated (px) | points | hull precision | majority of views |")
     print("|---|---|---|---|---|")
     for r in rows:

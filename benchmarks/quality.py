@@ -56,7 +56,8 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
     sfm.main(images, gt_ws, args.sfm_preset, cameras=gt, progress=False)
     res["methods"] = {}
     for m in methods:
-        ws = out / m
+        key = f"{m}-{args.tag}" if args.tag else m
+        ws = out / key
         if not ws.exists():
             shutil.copytree(gt_ws, ws, ignore=shutil.ignore_patterns("depth", "stereo", "fused.ply", "sfm"))
         adapted = None
@@ -75,29 +76,39 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         de = evaluate.main_depth(ws, gt, image_dir=images, progress=False, reference_cache=ref)
         cl = evaluate.main_cloud(ws / "fused.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
                                  progress=False, reference_cache=ref)
-        res["methods"][m] = {"depth_seconds": t_depth, "views": d["views"], "random_weights": d["random_weights"],
+        cloud_keys = ("precision", "recall", "fscore", "mean_accuracy", "mean_completeness", "hull_precision",
+                      "hull_precision_tol", "hull_tolerance_px", "threshold", "points")
+        masked = None
+        if masks is not None:  # the same depth maps fused with the object masks (`cider fuse --masks`)
+            fm = fuse.main(ws, output=ws / "fused_masked.ply", masks=masks, overwrite=True, progress=False)
+            cm = evaluate.main_cloud(ws / "fused_masked.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
+                                     progress=False, reference_cache=ref)
+            masked = {"fused_points": fm.get("num_points"), **{k: cm.get(k) for k in cloud_keys}}
+        res["methods"][key] = {"depth_seconds": t_depth, "views": d["views"], "random_weights": d["random_weights"],
                              "fused_points": f.get("num_points"), "depth": de["overall"],
-                             "cloud": {k: cl.get(k) for k in ("precision", "recall", "fscore", "mean_accuracy",
-                                                               "mean_completeness", "hull_precision",
-                                                               "threshold", "points")}}
+                               "cloud": {k: cl.get(k) for k in cloud_keys}, "checkpoint": args.checkpoint}
+        if masked is not None:
+            res["methods"][key]["cloud_masked"] = masked
         if adapted is not None:
-            res["methods"][m]["adapt"] = adapted
+            res["methods"][key]["adapt"] = adapted
     return res
 
 
 def table(results: list[dict]) -> str:
     head = ("set", "method", "w/in 0.5%", "w/in 1%", "w/in 2%", "med rel", "no depth", "points",
-            "F-score", "hull prec", "depth s")
+            "F-score", "hull prec", "hull 2px", "masked hull", "masked 2px", "depth s")
     rows = [head]
     for r in results:
         for m, v in r["methods"].items():
             d, c = v["depth"], v["cloud"]
+            cm = v.get("cloud_masked", {})
 
             def pct(x):
                 return "-" if x is None else f"{100 * x:.1f}"
             rows.append((r["set"], m, pct(d["within_0.5pct"]), pct(d["within_1pct"]), pct(d["within_2pct"]),
                          pct(d["median_rel_error"]), pct(d["no_depth"]), str(v["fused_points"]),
-                         pct(c["fscore"]), pct(c["hull_precision"]), f"{v['depth_seconds']:.0f}"))
+                         pct(c["fscore"]), pct(c["hull_precision"]), pct(c.get("hull_precision_tol")),
+                         pct(cm.get("hull_precision")), pct(cm.get("hull_precision_tol")), f"{v['depth_seconds']:.0f}"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
     lines = ["| " + " | ".join(x.ljust(w) for x, w in zip(row, widths)) + " |" for row in rows]
     lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
@@ -124,6 +135,8 @@ def main(argv=None):
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
     ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")
+    ap.add_argument("--tag", default=None, help="Name the results METHOD-TAG (workspace OUT/SET/METHOD-TAG), "
+                                                "e.g. to measure another --checkpoint beside the shipped one.")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     results = []

@@ -59,6 +59,10 @@ Point clouds (:func:`eval_cloud`)
     into at least one image and lie inside the object mask in *every* view whose image they
     project into (in front of the camera, nearest pixel); ``hull_precision_majority`` the share
     inside the mask in more than half of those views.  Points seen by no view count as outside.
+    ``hull_precision_tol`` is ``hull_precision`` against masks dilated by ``hull_tolerance_px``
+    (default :data:`HULL_TOLERANCE_PX`, in the masks' own pixels): object masks are accurate to a
+    pixel or two, and on dtu_scan37 even the SfM points triangulated with the GT cameras on the
+    object pass the strict test only at 96.0 % (99.1 % with 2 px; docs/BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -767,18 +771,27 @@ def _mean_below(d, max_dist):
     return float(np.mean(d)) if d.size else None
 
 
-def hull_counts(points, masks_and_cams) -> tuple[np.ndarray, np.ndarray]:
+HULL_TOLERANCE_PX = 2  # mask pixels: the tolerant visual-hull test (hull_precision_tol)
+
+
+def hull_counts(points, masks_and_cams, tolerance_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Per point: the number of views whose image it projects into, and of those, inside the mask.
 
     ``masks_and_cams``: iterable of ``(Camera, mask HxW bool)`` (or a dict of them); a camera
-    of another size than its mask is rescaled to the mask.
+    of another size than its mask is rescaled to the mask.  ``tolerance_px``: dilate each mask
+    by a disc of this radius (mask pixels) first.
     """
+    import cv2
+
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     items = masks_and_cams.values() if isinstance(masks_and_cams, dict) else masks_and_cams
     n_img = np.zeros(len(P), np.int64)
     n_mask = np.zeros(len(P), np.int64)
     for cam, mask in items:
         mask = np.asarray(mask, bool)
+        if tolerance_px > 0:
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * tolerance_px + 1, 2 * tolerance_px + 1))
+            mask = cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
         H, W = mask.shape
         if (cam.width, cam.height) != (W, H):
             cam = cam.resized_to(W, H)
@@ -797,7 +810,7 @@ def hull_counts(points, masks_and_cams) -> tuple[np.ndarray, np.ndarray]:
 
 
 def eval_cloud(points, reference_points, threshold: float, masks_and_cams=None,
-               max_dist: float | None = None) -> dict:
+               max_dist: float | None = None, hull_tolerance_px: int = HULL_TOLERANCE_PX) -> dict:
     """Accuracy, completeness, F-score (and visual-hull precision) of a cloud; module docstring."""
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     Q = np.asarray(reference_points, dtype=np.float64).reshape(-1, 3)
@@ -818,11 +831,16 @@ def eval_cloud(points, reference_points, threshold: float, masks_and_cams=None,
         "max_dist": max_dist,
     }
     if masks_and_cams is not None:
+        if not isinstance(masks_and_cams, dict):
+            masks_and_cams = list(masks_and_cams)  # read twice below
         n_img, n_mask = hull_counts(P, masks_and_cams)
         seen = n_img > 0
         out["hull_seen"] = float(np.mean(seen)) if len(P) else None
         out["hull_precision"] = float(np.mean(seen & (n_mask == n_img))) if len(P) else None
         out["hull_precision_majority"] = float(np.mean(seen & (2 * n_mask > n_img))) if len(P) else None
+        n_img_t, n_mask_t = hull_counts(P, masks_and_cams, hull_tolerance_px)
+        out["hull_tolerance_px"] = int(hull_tolerance_px)
+        out["hull_precision_tol"] = float(np.mean((n_img_t > 0) & (n_mask_t == n_img_t))) if len(P) else None
     return out
 
 

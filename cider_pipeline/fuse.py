@@ -264,7 +264,7 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 # --- the stage ------------------------------------------------------------------------------
 
 def colors_at_depth_resolution(image: np.ndarray, image_cam: Camera, depth_cam: Camera) -> np.ndarray:
-    """The image resampled onto the depth map's pixel grid (HxWx3 uint8).
+    """The image resampled onto the depth map's pixel grid (HxWx3 uint8, or any HxW(xC) array).
 
     A plain resize (``cv2.INTER_AREA``) when the depth camera is the image camera resized; when
     the depth map is also cropped (its principal point shifted), the resized image is shifted
@@ -338,14 +338,22 @@ def find_masks(mask_dir, names: Sequence[str]) -> dict[str, Path]:
     return out
 
 
-def read_mask(path, shape: tuple[int, int]) -> np.ndarray:
-    """A mask file as bool (grey level >= 128 is kept), resized to ``shape`` (nearest)."""
+def read_mask(path, image_cam: Camera, depth_cam: Camera) -> np.ndarray:
+    """A mask file as bool on the depth map's pixel grid (grey level >= 128 is object).
+
+    The mask is taken at the image's size (resized if it has another), then resampled onto the
+    depth grid like the colours (:func:`colors_at_depth_resolution`); a depth pixel is kept only
+    when its whole footprint is object (area average >= 0.999): a depth pixel that straddles the
+    silhouette mixes object and background depth, and fused it lands outside the object in
+    other views (docs/BENCHMARKS.md, "Where DTU's visual-hull precision goes").
+    """
     m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if m is None:
         raise CiderError(f"{path}: not a readable mask image")
-    if m.shape != tuple(shape):
-        m = cv2.resize(m, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
-    return m >= 128
+    m = (m >= 128).astype(np.float32)
+    if m.shape != (image_cam.height, image_cam.width):
+        m = cv2.resize(m, (image_cam.width, image_cam.height), interpolation=cv2.INTER_NEAREST)
+    return colors_at_depth_resolution(m, image_cam, depth_cam) >= 0.999
 
 
 def _summary_from_record(record: dict) -> dict:
@@ -421,7 +429,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         colors.append(colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
         srcs = [position[s] for s, _ in v.sources if s in position]
         sources.append(srcs[:settings["num_sources"]])
-        view_masks.append(read_mask(mask_files[v.name], depth.shape) if v.name in mask_files else None)
+        view_masks.append(read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None)
 
     with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
         result = fuse_views(depths, confs_, cameras, colors, sources,

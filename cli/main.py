@@ -543,7 +543,8 @@ def eval_cloud_cmd(ply, gt, workspace, image_dir, mask_dir, threshold, output):
     click.echo(f"  mean accuracy {_fmt(r['mean_accuracy'])}, mean completeness {_fmt(r['mean_completeness'])}")
     if r.get("hull_precision") is not None:
         click.echo(f"  visual-hull precision {_fmt(r['hull_precision'], True)} "
-                   f"(majority of views: {_fmt(r.get('hull_precision_majority'), True)})")
+                   f"(majority of views: {_fmt(r.get('hull_precision_majority'), True)}; "
+                   f"within {r.get('hull_tolerance_px')} px of the masks: {_fmt(r.get('hull_precision_tol'), True)})")
 
 
 def main():

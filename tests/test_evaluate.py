@@ -455,6 +455,13 @@ def test_visual_hull_precision():
     r = eval_cloud(pts, pts, threshold=0.01, masks_and_cams=list(zip(cams, masks)))
     assert r["hull_precision"] == pytest.approx(1 / 4)
     assert r["hull_seen"] == pytest.approx(3 / 4)
+    # 1 px = 0.02 world units here: the point at x = 0.32 is a pixel outside two masks, so it passes
+    # the tolerant test (2 px); x = 0.5 is 10 px outside and fails it
+    np.testing.assert_array_equal(ev.hull_counts(pts, list(zip(cams, masks)), tolerance_px=2)[1], [3, 3, 0, 0])
+    assert r["hull_tolerance_px"] == ev.HULL_TOLERANCE_PX == 2
+    assert r["hull_precision_tol"] == pytest.approx(2 / 4)
+    assert eval_cloud(pts, pts, threshold=0.01, masks_and_cams=zip(cams, masks),
+                      hull_tolerance_px=0)["hull_precision_tol"] == pytest.approx(1 / 4)
     pts2 = np.array([[0.25, 0.3, 0.0], [0.32, 0.3, 0.0]])
     masks[1] = mask_x_below(cams[1], 0.35)  # now the second point is inside 2 of 3
     r = eval_cloud(pts2, pts2, threshold=0.01, masks_and_cams=list(zip(cams, masks)))

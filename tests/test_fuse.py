@@ -394,3 +394,25 @@ def test_main_with_object_masks(tmp_path, caplog):
     assert set(fuse.find_masks(mdir, ["00000001.png", "x.png"])) == {"00000001.png"}
     with pytest.raises(CiderError, match="does not exist"):
         fuse.main(root, progress=False, masks=tmp_path / "nope")
+
+
+def test_read_mask_keeps_only_depth_pixels_wholly_inside(tmp_path):
+    # a 32x16 image whose object is the columns x < 13: at 1/4 resolution (8x4 depth pixels of 4x4
+    # image pixels) depth columns 0-2 (image x 0-11) are wholly object, column 3 (x 12-15)
+    # straddles the silhouette and is dropped, as are all columns beyond
+    img = np.zeros((16, 32, 3), np.uint8)
+    img[:, :13] = 255
+    write_image(tmp_path / "m.png", img)
+    cam = Camera(np.array([[40.0, 0, 16], [0, 40.0, 8], [0, 0, 1]]), np.eye(3), np.zeros(3), 32, 16)
+    m = fuse.read_mask(tmp_path / "m.png", cam, cam.scaled(0.25))
+    assert m.shape == (4, 8)
+    np.testing.assert_array_equal(m[0], [1, 1, 1, 0, 0, 0, 0, 0])
+    assert (m == m[0]).all()
+    # a depth grid cropped by one depth pixel on the left sees the same columns shifted by one
+    crop = fuse.read_mask(tmp_path / "m.png", cam, cam.scaled(0.25).cropped(1, 0, 6, 4))
+    np.testing.assert_array_equal(crop[0], [1, 1, 0, 0, 0, 0])
+    # a mask file at twice the image size gives the same result; soft grey >= 128 is object
+    big = np.repeat(np.repeat(img, 2, 0), 2, 1)
+    big[:, 26:] = 127
+    write_image(tmp_path / "big.png", big)
+    np.testing.assert_array_equal(fuse.read_mask(tmp_path / "big.png", cam, cam.scaled(0.25)), m)

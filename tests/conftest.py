@@ -23,18 +23,16 @@ def ring_cameras(n=6, radius=2.0, width=64, height=48, f=60.0, height_z=0.5):
     return cams
 
 
-@pytest.fixture
-def tiny_workspace(tmp_path):
-    """A workspace of 6 noise images with ring cameras and points on a unit sphere."""
+def noise_workspace(ws, cams, photos, seed=0):
+    """A workspace at ``ws`` of noise images (written to ``photos``) seen by ``cams``, with
+    points on the unit sphere's front as the SfM points."""
     from cider_pipeline.sfm import write_workspace_from_cameras
 
-    rng = np.random.default_rng(0)
-    cams = ring_cameras()
-    src = tmp_path / "photos"
-    src.mkdir()
+    rng = np.random.default_rng(seed)
+    photos.mkdir(parents=True)
     paths = []
     for c in cams:
-        p = src / c.name
+        p = photos / c.name
         write_image(p, rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8))
         paths.append(p)
     d = rng.normal(size=(400, 3))
@@ -45,9 +43,14 @@ def tiny_workspace(tmp_path):
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
         ok &= (pts @ (c.center / np.linalg.norm(c.center))) > 0  # the front of the sphere
         vis.append(np.nonzero(ok)[0])
-    ws = tmp_path / "ws"
     write_workspace_from_cameras(ws, paths, cams, pts, vis)
     return ws
+
+
+@pytest.fixture
+def tiny_workspace(tmp_path):
+    """A workspace of 6 noise images with ring cameras and points on a unit sphere."""
+    return noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
 
 
 def run(*args):

@@ -23,7 +23,7 @@ from cider_pipeline.io import mvsnet
 from cider_pipeline.io.images import write_image
 from cider_pipeline.lock import LOCK_NAME
 
-from conftest import one_line_error, ring_cameras, run
+from conftest import noise_workspace, one_line_error, ring_cameras, run
 
 REPO = Path(__file__).resolve().parents[1]
 # planesweep: bit-identical whatever the thread count (the network's last bits depend on it)
@@ -31,25 +31,8 @@ DEPTH_ARGS = ["--method", "planesweep", "--max-size", 400, "--num-depths", 64, "
 
 
 def make_workspace(ws, width=400, height=300, n=6, seed=0):
-    rng = np.random.default_rng(seed)
     cams = ring_cameras(n, width=width, height=height, f=300.0 * width / 320)
-    src = ws.parent / (ws.name + "-photos")
-    src.mkdir(parents=True)
-    paths = []
-    for c in cams:
-        p = src / c.name
-        write_image(p, rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8))
-        paths.append(p)
-    d = rng.normal(size=(400, 3))
-    pts = d / np.linalg.norm(d, axis=1, keepdims=True)
-    vis = []
-    for c in cams:
-        uv, z = c.project(pts)
-        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
-        ok &= (pts @ (c.center / np.linalg.norm(c.center))) > 0
-        vis.append(np.nonzero(ok)[0])
-    sfm.write_workspace_from_cameras(ws, paths, cams, pts, vis)
-    return ws
+    return noise_workspace(ws, cams, ws.parent / (ws.name + "-photos"), seed)
 
 
 def snapshot(root):

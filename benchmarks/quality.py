@@ -84,7 +84,7 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
             cm = evaluate.main_cloud(ws / "fused_masked.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
                                      progress=False, reference_cache=ref)
             masked = {"fused_points": fm.get("num_points"), **{k: cm.get(k) for k in cloud_keys}}
-        res["methods"][key] = {"depth_seconds": t_depth, "views": d["views"], "random_weights": d["random_weights"],
+        res["methods"][key] = {"depth_seconds": t_depth, "depth_views_computed": d.get("computed"), "views": d["views"], "random_weights": d["random_weights"],
                              "fused_points": f.get("num_points"), "depth": de["overall"],
                                "cloud": {k: cl.get(k) for k in cloud_keys}, "checkpoint": args.checkpoint}
         if masked is not None:
@@ -154,6 +154,11 @@ def main(argv=None):
         r = run_set(name, SETS[name], args.out / name, args.methods, args)
         if name in previous:
             merged = previous.pop(name)
+            for k, v in r["methods"].items():  # depth maps that were up to date keep their measured time
+                old = merged["methods"].get(k, {})
+                if v.get("depth_views_computed") == 0 and "depth_seconds" in old:
+                    v["depth_seconds"] = old["depth_seconds"]
+                    v["depth_views_computed"] = old.get("depth_views_computed")
             merged["methods"].update(r["methods"])
             merged.update({k: v for k, v in r.items() if k != "methods"})
             r = merged

@@ -80,8 +80,10 @@ def depth_paths(root, index: int) -> dict[str, Path]:
 def image_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image file, as read by :func:`cider_pipeline.io.images.read_image`.
 
-    Remembered per file (path, size, modification time) for the life of the process, so the
-    stages of one ``cider reconstruct`` or ``cider eval`` decode each image for its size once.
+    Plain JPEGs and PNGs (:func:`~cider_pipeline.io.images.plain_image_size`) from their header;
+    other files are decoded, remembered per file (path, size, modification time) for the life
+    of the process, so the stages of one ``cider reconstruct`` or ``cider eval`` decode each
+    such image for its size once.
     """
     st = Path(path).stat()
     return _image_size(str(path), st.st_size, st.st_mtime_ns)
@@ -89,8 +91,11 @@ def image_size(path: Path) -> tuple[int, int]:
 
 @functools.lru_cache(maxsize=4096)
 def _image_size(path: str, _size: int, _mtime_ns: int) -> tuple[int, int]:
-    from .io.images import read_image
+    from .io.images import plain_image_size, read_image
 
+    size = plain_image_size(path)
+    if size is not None:
+        return size
     img = read_image(path)
     return img.shape[1], img.shape[0]
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cider_pipeline import sfm, workspace
-from cider_pipeline.io.images import needs_normalising, read_image, write_image
+from cider_pipeline.io.images import needs_normalising, plain_image_size, read_image, write_image
 
 from conftest import EXAMPLE, one_line_error, run
 
@@ -173,6 +173,9 @@ def test_sixteen_bit_gray_rgba_and_palette_images_are_normalised(tmp_path):
                    "gray.png": "grayscale PNG", "gray.jpg": "grayscale JPEG", "alpha.png": "RGBA PNG",
                    "palette.png": "palette PNG", "other.bmp": ".bmp format"}
     assert np.array_equal(read_image(d / "palette.png"), pal[idx])  # what every stage reads
+    for p in sorted(d.iterdir()):  # plain files' sizes from the header, the others' by decoding
+        assert (plain_image_size(p) is None) == (why[p.name] is not None), p.name
+        assert workspace.image_size(p) == read_image(p).shape[1::-1] == (128, 96), p.name
     names = sorted(why)
     rewritten = sfm.prepare_photos(d, tmp_path / "colmap", names)
     assert set(rewritten) == {s for s, w in why.items() if w}
@@ -208,6 +211,7 @@ def test_exif_orientation_is_read_upright(tmp_path):
         assert needs_normalising(p) == f"EXIF orientation {orientation}"
         up = read_image(p)
         assert up.shape == rgb.shape
+        assert plain_image_size(p) is None and workspace.image_size(p) == (128, 96)  # upright
         assert np.abs(up.astype(int) - rgb).mean() < 3
         sfm.prepare_photos(tmp_path, tmp_path / "colmap", [p.name])
         q = tmp_path / "colmap" / p.name

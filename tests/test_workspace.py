@@ -16,3 +16,18 @@ def test_image_size_follows_the_file(tmp_path):
     st = p.stat()
     os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a new modification time, surely
     assert image_size(p) == (12, 9)
+
+
+def test_header_sizes_of_the_real_photos_are_the_decoded_ones():
+    from pathlib import Path
+
+    from cider_pipeline.io.images import is_image_name, plain_image_size, read_image
+
+    root = Path(__file__).resolve().parents[1]
+    photos = sorted((root / "examples" / "templeSparseRing" / "images").iterdir())[:3]
+    for name in ("dtu_scan37/images", "fountain-P11/images", "sacre_coeur", "kermit"):  # JPEG, PNG
+        d = root.parent / "shared" / "data" / name
+        photos += sorted(p for p in d.iterdir() if is_image_name(p))[:2] if d.is_dir() else []
+    for p in photos:
+        size = plain_image_size(p)
+        assert size is None or size == read_image(p).shape[1::-1], p

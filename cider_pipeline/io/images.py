@@ -46,9 +46,10 @@ def write_image(path, rgb: np.ndarray) -> None:
 
 # --- what COLMAP reads as we do ----------------------------------------------------------------
 
-def _jpeg_header(data: bytes) -> tuple[int | None, int | None, int]:
-    """(components, sample precision, EXIF orientation) from a JPEG's markers (None if not found)."""
-    comps = precision = None
+def _jpeg_header(data: bytes) -> tuple[int | None, int | None, int, tuple[int, int] | None]:
+    """(components, sample precision, EXIF orientation, (width, height) as stored) from a
+    JPEG's markers (None if not found)."""
+    comps = precision = size = None
     orientation = 1
     i = 2
     while i + 4 <= len(data):
@@ -68,11 +69,12 @@ def _jpeg_header(data: bytes) -> tuple[int | None, int | None, int]:
         elif marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
             if len(seg) >= 6:
                 precision, comps = seg[0], seg[5]
+                size = int.from_bytes(seg[3:5], "big"), int.from_bytes(seg[1:3], "big")
             break
         elif marker in (0xDA, 0xD9):
             break
         i += 2 + seg_len
-    return comps, precision, orientation
+    return comps, precision, orientation, size
 
 
 def _exif_orientation(tiff: bytes) -> int | None:
@@ -91,11 +93,12 @@ def _exif_orientation(tiff: bytes) -> int | None:
     return None
 
 
-def _png_header(data: bytes) -> tuple[int | None, int | None, bool]:
-    """(bit depth, colour type, has an eXIf chunk) of a PNG."""
+def _png_header(data: bytes) -> tuple[int | None, int | None, bool, tuple[int, int] | None]:
+    """(bit depth, colour type, has an eXIf chunk, (width, height)) of a PNG."""
     if len(data) < 33 or data[12:16] != b"IHDR":
-        return None, None, False
+        return None, None, False, None
     depth, ctype = data[24], data[25]
+    size = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     i, exif = 8, False
     while i + 8 <= len(data):
         n, kind = int.from_bytes(data[i:i + 4], "big"), data[i + 4:i + 8]
@@ -104,7 +107,7 @@ def _png_header(data: bytes) -> tuple[int | None, int | None, bool]:
         if kind in (b"IDAT", b"IEND"):
             break
         i += 12 + n
-    return depth, ctype, exif
+    return depth, ctype, exif, size
 
 
 def needs_normalising(path) -> str | None:
@@ -115,29 +118,41 @@ def needs_normalising(path) -> str | None:
     chunk.  Everything else (an EXIF rotation, which COLMAP ignores, CMYK or grayscale JPEG,
     16-bit, grayscale, RGBA or palette PNG, other formats) gets a normalised copy for SfM.
     """
+    return _inspect(path)[0]
+
+
+def plain_image_size(path) -> tuple[int, int] | None:
+    """(width, height) of a plain file (one :func:`needs_normalising` passes) from its header,
+    without decoding it: what :func:`read_image` returns for it.  None for any other file."""
+    why, size = _inspect(path)
+    return size if why is None else None
+
+
+def _inspect(path) -> tuple[str | None, tuple[int, int] | None]:
+    """(:func:`needs_normalising`'s answer, the size in the header or None)."""
     path = Path(path)
     with open(path, "rb") as f:
         head = f.read(1 << 18)  # the frame header follows EXIF (with its thumbnail, up to 64 KiB)
     if head[:2] == b"\xff\xd8":
-        comps, precision, orientation = _jpeg_header(head)
+        comps, precision, orientation, size = _jpeg_header(head)
         if orientation != 1:
-            return f"EXIF orientation {orientation}"
+            return f"EXIF orientation {orientation}", size
         if comps != 3:
-            return {1: "grayscale JPEG", 4: "CMYK JPEG"}.get(comps, f"JPEG with {comps} components")
+            return {1: "grayscale JPEG", 4: "CMYK JPEG"}.get(comps, f"JPEG with {comps} components"), size
         if precision != 8:
-            return f"{precision}-bit JPEG"
-        return None
+            return f"{precision}-bit JPEG", size
+        return None, size
     if head[:8] == b"\x89PNG\r\n\x1a\n":
-        depth, ctype, exif = _png_header(head)
+        depth, ctype, exif, size = _png_header(head)
         if exif:
-            return "EXIF chunk in a PNG"
+            return "EXIF chunk in a PNG", size
         if depth != 8:
-            return f"{depth}-bit PNG"
+            return f"{depth}-bit PNG", size
         if ctype != 2:
             return {0: "grayscale PNG", 3: "palette PNG", 4: "grayscale+alpha PNG", 6: "RGBA PNG"}.get(
-                ctype, f"PNG colour type {ctype}")
-        return None
-    return f"{path.suffix or 'unknown'} format"
+                ctype, f"PNG colour type {ctype}"), size
+        return None, size
+    return f"{path.suffix or 'unknown'} format", None
 
 
 def write_normalised(path, rgb: np.ndarray) -> None:

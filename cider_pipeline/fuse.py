@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -60,6 +62,7 @@ from .utils import CiderError, file_fingerprint
 logger = logging.getLogger(__name__)
 
 EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
+_THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
 
 confs = {
     # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
@@ -120,12 +123,36 @@ def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float
     return valid
 
 
-def _world_normals(depth: np.ndarray, cam: Camera) -> np.ndarray:
-    """(H, W, 3) unit world-frame normals of a depth map, toward the camera (geometry module)."""
+def _world_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N, 3) unit world-frame normals of a depth map's pixels (rows, cols), toward the camera."""
     from .geometry import normals_from_depth
 
-    n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True).astype(np.float64)
+    n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                               pixels=(rows, cols)).astype(np.float64)
     return n_cam @ cam.R  # R^T n for every pixel
+
+
+@dataclass
+class _ViewData:
+    """What fusion reads of one view, flat over its H*W pixels and computed once: validity,
+    depth, and at valid pixels the back-projected world point and the world normal."""
+    valid: np.ndarray   # (H*W,) bool
+    depth: np.ndarray   # (H*W,) float64
+    X: np.ndarray       # (H*W, 3) float64 world points (0 where not valid)
+    normal: np.ndarray  # (H*W, 3) float64 world normals (0 where not valid)
+    color: np.ndarray | None  # (H*W, 3) uint8, or None (grey)
+
+
+def _view_data(depth: np.ndarray, valid: np.ndarray, cam: Camera, color: np.ndarray | None) -> _ViewData:
+    rows, cols = np.nonzero(valid)
+    d = depth[rows, cols].astype(np.float64)
+    flat = rows * depth.shape[1] + cols
+    X = np.zeros((depth.size, 3))
+    X[flat] = cam.backproject(_uv(rows, cols), d)
+    normal = np.zeros((depth.size, 3))
+    normal[flat] = _world_normals(depth, cam, rows, cols)
+    return _ViewData(valid.ravel(), depth.astype(np.float64).ravel(), X, normal,
+                     None if color is None else np.asarray(color).reshape(-1, 3))
 
 
 def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
@@ -176,73 +203,75 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     depths = [np.asarray(d, dtype=np.float32) for d in depths]
     valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
                         min_confidence, None if masks is None else masks[i]) for i in range(n)]
-    used = [np.zeros(d.shape, bool) for d in depths]
+    # per view, independent of the others: in threads (numpy releases the GIL)
+    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+        views = list(pool.map(lambda i: _view_data(depths[i], valid[i], cameras[i],
+                                                    None if colors is None else colors[i]), range(n)))
+    used = [np.zeros(d.size, bool) for d in depths]
 
-    def colors_of(i, rows, cols):
-        if colors is None or colors[i] is None:
-            return np.full((len(rows), 3), 128.0)
-        return np.asarray(colors[i])[rows, cols].astype(np.float64)
-
-    normal_maps: dict[int, np.ndarray] = {}
-
-    def normals_of(v: int) -> np.ndarray:
-        if v not in normal_maps:
-            normal_maps[v] = _world_normals(depths[v], cameras[v])
-        return normal_maps[v]
+    def colors_of(v: _ViewData, flat: np.ndarray) -> np.ndarray:
+        if v.color is None:
+            return np.full((len(flat), 3), 128.0)
+        return v.color[flat].astype(np.float64)
 
     out_pts, out_col, out_nrm, out_cnt, out_ref, per_view = [], [], [], [], [], []
     for r in range(n):
-        cam_r, depth_r = cameras[r], depths[r]
-        cand = valid[r] & ~used[r]
-        rows, cols = np.nonzero(cand)
-        d_ref = depth_r[rows, cols].astype(np.float64)
+        cam_r, view_r = cameras[r], views[r]
+        cand = view_r.valid & ~used[r]
+        flat_r = np.nonzero(cand)[0]
+        rows, cols = np.divmod(flat_r, depths[r].shape[1])
+        d_ref = view_r.depth[flat_r]
         uv_ref = _uv(rows, cols)
-        X_ref = cam_r.backproject(uv_ref, d_ref)
-        sum_X = X_ref.copy()
-        sum_col = colors_of(r, rows, cols)
-        sum_nrm = normals_of(r)[rows, cols]
-        count = np.ones(len(rows), np.int32)
-        hits = []
+        X_ref = view_r.X[flat_r]
+        count = np.ones(len(flat_r), np.int32)
+        hits = []  # (source, candidate positions, source pixels, their points) of consistent pairs
         for s in sources[r]:
             s = int(s)
-            cam_s, depth_s = cameras[s], depths[s]
-            Hs, Ws = depth_s.shape
+            cam_s, view_s = cameras[s], views[s]
+            Hs, Ws = depths[s].shape
             uv_s, z_s = cam_s.project(X_ref)
             with np.errstate(invalid="ignore"):
                 inside = ((z_s > 0) & (uv_s[:, 0] >= 0) & (uv_s[:, 0] < Ws)
                           & (uv_s[:, 1] >= 0) & (uv_s[:, 1] < Hs))
             idx = np.nonzero(inside)[0]
-            cs = np.floor(uv_s[idx, 0]).astype(np.int64)
-            rs = np.floor(uv_s[idx, 1]).astype(np.int64)
-            ok = valid[s][rs, cs]
-            idx, rs, cs = idx[ok], rs[ok], cs[ok]
-            X_s = cam_s.backproject(_uv(rs, cs), depth_s[rs, cs].astype(np.float64))
+            flat_s = np.floor(uv_s[idx, 1]).astype(np.int64) * Ws + np.floor(uv_s[idx, 0]).astype(np.int64)
+            ok = view_s.valid[flat_s]
+            idx, flat_s = idx[ok], flat_s[ok]
+            X_s = view_s.X[flat_s]
             uv_back, z_back = cam_r.project(X_s)
             err = np.linalg.norm(uv_back - uv_ref[idx], axis=1)
-            rel = np.abs(z_back - d_ref[idx]) / d_ref[idx]
+            d_idx = d_ref[idx]
+            rel = np.abs(z_back - d_idx) / d_idx
             good = (err < max_reproj_error) & (rel < max_rel_depth_diff)
-            idx, rs, cs, X_s = idx[good], rs[good], cs[good], X_s[good]
-            sum_X[idx] += X_s
-            sum_col[idx] += colors_of(s, rs, cs)
-            sum_nrm[idx] += normals_of(s)[rs, cs]
+            idx = idx[good]
             count[idx] += 1
-            hits.append((s, idx, rs, cs))
+            hits.append((s, idx, flat_s[good], X_s[good]))
         keep = count >= min_views
         k = count[keep]
-        out_pts.append((sum_X[keep] / k[:, None]).astype(np.float32))
-        out_col.append(np.clip(np.round(sum_col[keep] / k[:, None]), 0, 255).astype(np.uint8))
-        nrm = sum_nrm[keep]
-        norm = np.linalg.norm(nrm, axis=1, keepdims=True)
-        out_nrm.append((nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32))
+        # sums over the kept points only, the reference first, then the sources in order
+        flat_k = flat_r[keep]
+        sum_X = X_ref[keep]
+        sum_col = colors_of(view_r, flat_k)
+        sum_nrm = view_r.normal[flat_k]
+        rank = np.cumsum(keep) - 1  # candidate position -> kept position
+        for s, idx, flat_s, X_s in hits:
+            kept = keep[idx]
+            pos, flat_s = rank[idx[kept]], flat_s[kept]
+            sum_X[pos] += X_s[kept]
+            sum_col[pos] += colors_of(views[s], flat_s)
+            sum_nrm[pos] += views[s].normal[flat_s]
+            if dedup:
+                used[s][flat_s] = True
+        if dedup:
+            used[r][flat_k] = True
+        out_pts.append((sum_X / k[:, None]).astype(np.float32))
+        out_col.append(np.clip(np.round(sum_col / k[:, None]), 0, 255).astype(np.uint8))
+        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+        out_nrm.append((sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32))
         out_cnt.append(k)
         out_ref.append(np.full(len(k), r, np.int32))
-        if dedup:
-            for s, idx, rs, cs in hits:
-                kept = keep[idx]
-                used[s][rs[kept], cs[kept]] = True
-            used[r][rows[keep], cols[keep]] = True
-        per_view.append({"candidates": int(valid[r].sum()),
-                         "already_fused": int((valid[r] & ~cand).sum()),
+        per_view.append({"candidates": int(view_r.valid.sum()),
+                         "already_fused": int((view_r.valid & ~cand).sum()),
                          "fused": int(keep.sum())})
         if progress is not None:
             progress(r)

@@ -227,47 +227,61 @@ def depth_to_camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray, edge_rel_depth: float | None = 0.05,
-                       fallback_to_ray: bool = False) -> np.ndarray:
+                       fallback_to_ray: bool = False, pixels: tuple[np.ndarray, np.ndarray] | None = None
+                       ) -> np.ndarray:
     """(H, W, 3) unit normals in the camera frame, facing the camera (``n . X < 0``).
 
     Central differences of the back-projected points; where a neighbour has no depth, or lies
     across a depth edge (relative depth difference above ``edge_rel_depth``), one-sided
     differences; where neither works the normal is 0, or with ``fallback_to_ray`` the unit
     vector toward the camera.  Pixels without depth get 0.
+
+    ``pixels=(rows, cols)``: only the normals of those pixels, (N, 3): the whole map's values
+    there (a normal depends on its pixel and its four neighbours only).
     """
     depth = np.asarray(depth, dtype=np.float64)
-    P = depth_to_camera_points(depth, K)
-    valid = np.isfinite(depth) & (depth > 0)
     h, w = depth.shape
+    # x, y, z of every pixel, flat, padded by a border without depth: every pixel has four
+    # neighbours, at flat offsets +-1 (columns) and +-W (rows), and nothing wraps around
+    W = w + 2
+    pad = [np.pad(c, 1).ravel() for c in np.moveaxis(depth_to_camera_points(depth, K), -1, 0)]
+    d_pad = pad[2]
+    with np.errstate(invalid="ignore"):
+        valid_pad = np.isfinite(d_pad) & (d_pad > 0)
+    if pixels is None:
+        idx = (np.arange(1, h + 1)[:, None] * W + np.arange(1, w + 1)).ravel()
+    else:
+        idx = (np.asarray(pixels[0], np.int64) + 1) * W + np.asarray(pixels[1], np.int64) + 1
+    P = [c[idx] for c in pad]
+    d0, valid = P[2], valid_pad[idx]
 
-    def one_side(axis, step):
-        """Difference to the neighbour at +step along axis, and whether it is usable."""
-        Pn = np.roll(P, -step, axis=axis)
-        dn = np.roll(depth, -step, axis=axis)
-        ok = np.roll(valid, -step, axis=axis) & valid
+    def one_side(step):
+        """Difference (3 arrays) to the neighbour at flat offset ``step``, and whether it is usable."""
+        j = idx + step
+        ok = valid_pad[j] & valid
         if edge_rel_depth is not None:
             with np.errstate(invalid="ignore"):
-                ok &= np.abs(dn - depth) <= edge_rel_depth * depth
-        idx = [slice(None)] * 2
-        idx[axis] = slice(-1, None) if step > 0 else slice(0, 1)
-        ok[tuple(idx)] = False  # no wrap-around
-        return (Pn - P) * step, ok
+                ok &= np.abs(d_pad[j] - d0) <= edge_rel_depth * d0
+        sign = 1.0 if step > 0 else -1.0
+        return [(c[j] - p) * sign for c, p in zip(pad, P)], ok
 
-    def diff(axis):
-        fwd, ok_f = one_side(axis, 1)
-        bwd, ok_b = one_side(axis, -1)
-        d = np.where((ok_f & ok_b)[..., None], fwd + bwd, np.where(ok_f[..., None], fwd, bwd))
-        return d, ok_f | ok_b
+    def diff(step):
+        fwd, ok_f = one_side(step)
+        bwd, ok_b = one_side(-step)
+        both = ok_f & ok_b
+        return [np.where(both, f + b, np.where(ok_f, f, b)) for f, b in zip(fwd, bwd)], ok_f | ok_b
 
-    dx, okx = diff(1)
-    dy, oky = diff(0)
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    ok = okx & oky & valid & (norm[..., 0] > 1e-300)
-    n = np.where(ok[..., None], n / np.maximum(norm, 1e-300), 0.0)
-    flip = np.sum(n * P, axis=-1, keepdims=True) > 0
-    n = np.where(flip, -n, n)
+    (ax, ay, az), okx = diff(1)
+    (bx, by, bz), oky = diff(W)
+    with np.errstate(invalid="ignore", over="ignore"):
+        n = [ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx]  # cross product
+        norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        ok = okx & oky & valid & (norm > 1e-300)
+        n = [np.where(ok, c / np.maximum(norm, 1e-300), 0.0) for c in n]
+        flip = n[0] * P[0] + n[1] * P[1] + n[2] * P[2] > 0
+    n = [np.where(flip, -c, c) for c in n]
     if fallback_to_ray:
-        ray = -P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-300)
-        n = np.where((valid & ~ok)[..., None], ray, n)
-    return np.where(valid[..., None], n, 0.0).astype(np.float32)
+        dist = np.maximum(np.sqrt(P[0] * P[0] + P[1] * P[1] + P[2] * P[2]), 1e-300)
+        n = [np.where(valid & ~ok, -p / dist, c) for c, p in zip(n, P)]
+    n = np.stack([np.where(valid, c, 0.0) for c in n], axis=-1).astype(np.float32)
+    return n.reshape(h, w, 3) if pixels is None else n

@@ -133,3 +133,20 @@ def test_normals_from_depth_of_a_tilted_plane_and_an_edge():
     # without edge handling the normals at the edge tilt
     n_raw = normals_from_depth(depth, K, edge_rel_depth=None)
     assert np.abs(n_raw[20, 39] - expect).max() > 0.1
+
+
+def test_normals_from_depth_at_some_pixels_are_the_whole_maps_there():
+    """``pixels=`` (what fusion uses) gives exactly the whole map's values: borders, edges, holes."""
+    from cider_pipeline.geometry import normals_from_depth
+
+    K = np.array([[80.0, 0, 30], [0, 80, 20], [0, 0, 1]])
+    rng = np.random.default_rng(1)
+    depth = 3.0 + rng.random((40, 60)) * 0.1
+    depth[:, 30:] += 1.0                         # an edge
+    depth[rng.random(depth.shape) < 0.1] = 0     # holes
+    depth[5, 5] = np.nan
+    rows, cols = np.nonzero(rng.random(depth.shape) < 0.3)
+    rows, cols = np.r_[rows, 0, 39, 0, 39, 5], np.r_[cols, 0, 59, 59, 0, 5]  # corners, the NaN
+    for kw in ({}, {"fallback_to_ray": True}, {"edge_rel_depth": None}):
+        full = normals_from_depth(depth, K, **kw)
+        assert np.array_equal(normals_from_depth(depth, K, pixels=(rows, cols), **kw), full[rows, cols])

@@ -317,6 +317,34 @@ def colors_at_depth_resolution(image: np.ndarray, image_cam: Camera, depth_cam: 
     return cv2.warpAffine(resized, M, (Wd, Hd), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def jpeg_reduction(path, image_cam: Camera, depth_cam: Camera) -> int:
+    """The largest factor (8, 4, 2; else 1) by which a JPEG can be decoded reduced
+    (:func:`~cider_pipeline.io.images.read_image`) for colours at the depth resolution: one
+    dividing both the image size and the integer scale from the image to the depth map (so the
+    reduced image is the image scaled by exactly 1/factor and what remains is a whole-pixel
+    average, as decoding whole does)."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg"):
+        return 1
+    scale = [image_cam.K[i, i] / depth_cam.K[i, i] for i in (0, 1)]
+    if any(abs(s - round(s)) > 1e-6 for s in scale):
+        return 1
+    for f in (8, 4, 2):
+        if (image_cam.width % f == 0 and image_cam.height % f == 0
+                and all(round(s) % f == 0 for s in scale)):
+            return f
+    return 1
+
+
+def colors_of_view(path, image_cam: Camera, depth_cam: Camera) -> np.ndarray:
+    """A view's colours at the depth resolution (:func:`colors_at_depth_resolution`), a JPEG
+    decoded reduced where the depth resolution allows (:func:`jpeg_reduction`): libjpeg's
+    scaled decoding instead of decoding whole and averaging: within 8 grey levels of it, mean < 0.5
+    (``tests/test_fuse.py``)."""
+    f = jpeg_reduction(path, image_cam, depth_cam)
+    cam = image_cam if f == 1 else image_cam.resized_to(image_cam.width // f, image_cam.height // f)
+    return colors_at_depth_resolution(read_image(path, reduce=f), cam, depth_cam)
+
+
 def _settings(conf: str, overrides: dict) -> dict:
     if conf not in confs:
         raise CiderError(f"unknown fusion preset '{conf}' (choose from {', '.join(confs)})")
@@ -436,21 +464,23 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         return {**_summary_from_record(record), "skipped": True}
 
     position = {v.index: i for i, v in enumerate(present)}
-    depths, confs_, cameras, colors, sources, view_masks = [], [], [], [], [], []
-    for v in tqdm(present, desc="fuse: load", unit="view", disable=not progress):
+
+    def load(v):
         p = ws.depth_paths(root, v.index)
         depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
         if depth.ndim != 2 or conf_map.shape != depth.shape:
             raise CiderError(f"{p['conf']}: confidence {conf_map.shape} does not match depth {depth.shape}")
         E, K, rng = mvsnet.read_cam(p["cam"])
         cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
-        depths.append(depth)
-        confs_.append(conf_map)
-        cameras.append(cam)
-        colors.append(colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
-        srcs = [position[s] for s, _ in v.sources if s in position]
-        sources.append(srcs[:settings["num_sources"]])
-        view_masks.append(read_mask(mask_files[v.name], depth.shape) if v.name in mask_files else None)
+        mask = read_mask(mask_files[v.name], depth.shape) if v.name in mask_files else None
+        return depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam), mask
+
+    # per view and independent: in threads (decoding and numpy release the GIL)
+    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+        loaded = list(tqdm(pool.map(load, present), total=len(present), desc="fuse: load", unit="view",
+                           disable=not progress))
+    depths, confs_, cameras, colors, view_masks = (list(x) for x in zip(*loaded))
+    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
 
     with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
         result = fuse_views(depths, confs_, cameras, colors, sources,

@@ -394,3 +394,30 @@ def test_main_with_object_masks(tmp_path, caplog):
     assert set(fuse.find_masks(mdir, ["00000001.png", "x.png"])) == {"00000001.png"}
     with pytest.raises(CiderError, match="does not exist"):
         fuse.main(root, progress=False, masks=tmp_path / "nope")
+
+
+def test_jpeg_colours_decoded_reduced_match_full_decoding(tmp_path):
+    """colors_of_view decodes a JPEG at 1/2, 1/4 or 1/8 (libjpeg's DCT scaling) where the depth
+    map is that small: within 8 grey levels (mean < 0.5) of decoding whole + INTER_AREA; a PNG
+    is decoded whole, identical."""
+    import cv2
+
+    from conftest import EXAMPLE
+    from cider_pipeline.io.images import read_image
+
+    rgb = read_image(sorted(EXAMPLE.iterdir())[0])  # 640x480
+    jpg, png = tmp_path / "a.jpg", tmp_path / "a.png"
+    cv2.imwrite(str(jpg), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    write_image(png, rgb)
+    K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
+    image_cam = Camera(K, np.eye(3), np.zeros(3), 640, 480)
+    for depth_cam, factor in [(image_cam.scaled(0.25), 4), (image_cam.scaled(0.3), 1), (image_cam.scaled(1 / 6), 2),
+                              (image_cam.scaled(0.125), 8), (image_cam.scaled(0.6), 1),
+                              (image_cam.scaled(0.25).cropped(0.375, 0.375, 159, 119), 4)]:
+        assert fuse.jpeg_reduction(jpg, image_cam, depth_cam) == factor
+        full = fuse.colors_at_depth_resolution(read_image(jpg), image_cam, depth_cam).astype(int)
+        diff = np.abs(fuse.colors_of_view(jpg, image_cam, depth_cam).astype(int) - full)
+        assert diff.max() <= 8 and diff.mean() < 0.5, (factor, diff.max(), diff.mean())
+        assert fuse.jpeg_reduction(png, image_cam, depth_cam) == 1
+        assert np.array_equal(fuse.colors_of_view(png, image_cam, depth_cam),
+                              fuse.colors_at_depth_resolution(rgb, image_cam, depth_cam))

@@ -15,11 +15,17 @@ def is_image_name(path) -> bool:
     return Path(path).suffix.lower() in IMAGE_EXTENSIONS
 
 
-def read_image(path) -> np.ndarray:
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def read_image(path, reduce: int = 1) -> np.ndarray:
     """Read an image as HxWx3 uint8 RGB, upright (EXIF orientation applied).
 
     Grayscale, RGBA, palette and 16-bit files are converted.  Raises CiderError naming the
-    file when it cannot be decoded.
+    file when it cannot be decoded.  ``reduce`` (2, 4 or 8; JPEG only, whose decoder scales
+    in the DCT, much faster than decoding whole and resizing): the image at 1/reduce of its
+    size, ``ceil(W / reduce)`` x ``ceil(H / reduce)``.
     """
     path = Path(path)
     try:
@@ -28,7 +34,9 @@ def read_image(path) -> np.ndarray:
         raise CiderError(f"{path}: cannot read ({e.strerror})") from None
     if buf.size == 0:
         raise CiderError(f"{path}: empty file")
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # applies EXIF orientation, drops alpha
+    if reduce != 1 and buf[:2].tobytes() != b"\xff\xd8":
+        raise ValueError(f"read_image: reduce={reduce} is for JPEG files only ({path})")
+    img = cv2.imdecode(buf, _REDUCED[reduce])  # applies EXIF orientation, drops alpha
     if img is None:
         raise CiderError(f"{path}: not a readable image (corrupt or unsupported format)")
     if img.dtype != np.uint8:

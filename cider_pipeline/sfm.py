@@ -127,8 +127,6 @@ def list_images(image_dir) -> tuple[list[str], list[dict]]:
     or ``img_1.png``: the same photo twice, or names that collide on case-insensitive disks).
     Subfolders are ignored with a warning; symbolic links to images are followed.
     """
-    from .workspace import image_size
-
     d = Path(image_dir)
     if not d.exists():
         raise CiderError(f"{d}: image folder does not exist")
@@ -154,7 +152,7 @@ def list_images(image_dir) -> tuple[list[str], list[dict]]:
             bad.append({"name": name, "reason": f"{path}: broken symbolic link"})
             continue
         try:
-            w, h = image_size(path)
+            h, w = read_image(path).shape[:2]  # decoded, not its header's size: a damaged file is skipped
         except CiderError as e:
             bad.append({"name": name, "reason": str(e)})
             continue

@@ -172,7 +172,7 @@ def fuse_options(f):
                      help="Largest reprojection error in pixels of the depth map (default 1)."),
         click.option("--masks", type=click.Path(), default=None,
                      help="Folder of object masks, one image per photo (same name or stem; white = keep): "
-                          "pixels outside are not fused."),
+                          "pixels outside are not fused (a depth pixel must lie wholly inside its mask)."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -525,7 +525,7 @@ def eval_depth_cmd(out, gt, image_dir, min_confidence, output):
 @click.option("--workspace", type=click.Path(), default=None, help="The cloud's workspace (default: the PLY's folder).")
 @click.option("--images", "image_dir", type=click.Path(), default=None, help="The GT cameras' photos.")
 @click.option("--masks", "mask_dir", type=click.Path(), default=None,
-              help="DTU object masks (NNN.png) for the visual-hull precision.")
+              help="DTU object masks (NNN.png) for the visual-hull precision (strict and within 2 px of the masks).")
 @click.option("--threshold", type=float, default=None,
               help="Distance threshold of the F-score in GT units (default 0.5 % of the scene size).")
 @click.option("--json", "output", type=click.Path(), default=None, help="Also write the report as JSON here.")

@@ -275,25 +275,31 @@ def self_supervised_loss(model, b: dict, c: dict, num_depths: int, dev, w=None):
 
 
 def validate(model, samples: list[dict], c: dict, dev) -> dict:
-    """Mean photometric loss (last head) and keypoint error over the validation crops."""
-    from .model.selfsup import photometric_loss, sparse_loss
+    """Over the validation crops (last head): the mean photometric loss, the mean relative depth
+    error at the SfM keypoints (``keypoint_rel_error``) and their share within 1 %
+    (``keypoint_within_1``, over all keypoints; ``keypoints`` their number)."""
+    from .model.selfsup import keypoint_rel_errors, photometric_loss
 
     w = _weights(c)
-    was_training = model.training
+    modes = [m.training for m in model.modules()]  # restored after (adapt freezes BN, train does not)
     model.eval()
     photo, sparse, n_sp = 0.0, 0.0, 0
+    within, n_kp = 0, 0
     with torch.no_grad():
         for b in samples:
             out = _forward(model, b, c["num_depths"], dev, all_heads=False)
             photo += float(photometric_loss(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev),
                                             b["t"].to(dev), out["depth"], w))
             if b["uv"][0] is not None and len(b["uv"][0]):
-                sparse += float(sparse_loss(out["depth"], [b["uv"][0].to(dev)], [b["z"][0].to(dev)]))
+                e = keypoint_rel_errors(out["depth"], [b["uv"][0].to(dev)], [b["z"][0].to(dev)])
+                sparse += float(e.mean())
                 n_sp += 1
-    if was_training:
-        model.train()
-        _freeze_bn(model)
-    return {"photometric": photo / max(len(samples), 1), "keypoint_rel_error": sparse / n_sp if n_sp else None}
+                within += int((e < 0.01).sum())
+                n_kp += int(e.numel())
+    for m, mode in zip(model.modules(), modes):
+        m.training = mode
+    return {"photometric": photo / max(len(samples), 1), "keypoint_rel_error": sparse / n_sp if n_sp else None,
+            "keypoint_within_1": within / n_kp if n_kp else None, "keypoints": n_kp}
 
 
 def inputs_key(root: Path, data: AdaptData, settings: dict) -> str:

@@ -430,6 +430,10 @@ def _reconstruct(ctx, photos, out, overwrite, o):
               help="Weight of the self-supervised loss against the supervised one.")
 @click.option("--self-sparse-weight", type=float, default=1.0, show_default=True,
               help="Weight of the SfM keypoint term inside the self-supervised loss (0: photometric only).")
+@click.option("--real-val", "real_val", multiple=True, type=click.Path(),
+              help="A workspace of real photos (from `cider sfm`) held out from training: best.pt is the "
+                   "checkpoint whose depth agrees best (share within 1 %) with its SfM keypoints, instead of "
+                   "the best on the synthetic validation; repeatable.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--export", "export_path", type=click.Path(), default=None,
               help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration) to this checkpoint.")
@@ -443,9 +447,11 @@ def train(run_dir, preset, export_path, **o):
         click.echo(f"train: iteration {e['iteration']} of {run_dir} written to {export_path}")
         return
     o["self_supervised"] = list(o["self_supervised"]) or None
+    o["real_val"] = list(o["real_val"]) or None
     s = loop.main(run_dir, preset, **o)
-    click.echo(f"train: {s['iterations']} iterations in {s['seconds']:.0f} s; best validation share "
-               f"within 1 %: {s['best_val_within_1']:.3f}; weights in {run_dir}/best.pt")
+    what = "real-photo keypoints" if o["real_val"] else "synthetic validation"
+    click.echo(f"train: {s['iterations']} iterations in {s['seconds']:.0f} s; best share within 1 % "
+               f"({what}): {s['best_val_within_1']:.3f}; weights in {run_dir}/best.pt")
 
 
 @cli.group("eval")

@@ -172,8 +172,8 @@ def smoothness_loss(depth_lowres: Tensor, ref_image: Tensor) -> Tensor:
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
 
 
-def sparse_loss(depth_lowres: Tensor, points_uv: Sequence[Tensor], points_z: Sequence[Tensor]) -> Tensor:
-    """Mean relative depth error at keypoints (scalar; 0 without keypoints).
+def keypoint_rel_errors(depth_lowres: Tensor, points_uv: Sequence[Tensor], points_z: Sequence[Tensor]) -> Tensor:
+    """Relative depth errors ``|d - z| / z`` at keypoints, all samples concatenated (P,).
 
     ``points_uv[b]`` (P_b, 2) are image coordinates (pixel centres at +0.5) of the network
     input of sample b; ``points_z[b]`` (P_b,) their depths.  The depth map is sampled
@@ -191,9 +191,14 @@ def sparse_loss(depth_lowres: Tensor, points_uv: Sequence[Tensor], points_z: Seq
         d = F.grid_sample(depth_lowres[b][None, None], grid.view(1, 1, -1, 2).to(depth_lowres.dtype),
                           mode="bilinear", padding_mode="border", align_corners=True).view(-1)
         errs.append(((d - z) / z).abs())
-    if not errs:
-        return depth_lowres.sum() * 0
-    return torch.cat(errs).mean()
+    return torch.cat(errs) if errs else depth_lowres.new_zeros(0)
+
+
+def sparse_loss(depth_lowres: Tensor, points_uv: Sequence[Tensor], points_z: Sequence[Tensor]) -> Tensor:
+    """Mean relative depth error at keypoints (scalar; 0 without keypoints); see
+    :func:`keypoint_rel_errors`."""
+    e = keypoint_rel_errors(depth_lowres, points_uv, points_z)
+    return e.mean() if e.numel() else depth_lowres.sum() * 0
 
 
 def selfsup_loss(depths: Sequence[Tensor], images: Tensor, K: Tensor, R: Tensor, t: Tensor,

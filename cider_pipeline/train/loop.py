@@ -34,6 +34,8 @@ from ..utils import CiderError, atomic_path
 
 logger = logging.getLogger("cider")
 
+REAL_VAL_NUM_DEPTHS = 96  # --real-val runs the network as `cider depth` does (NETWORK_NUM_DEPTHS)
+
 confs = {
     "paper": {"num_views": 3, "num_depths": 192, "crop": (640, 512), "batch_size": 1,
               "optimizer": "rmsprop", "lr": 1e-3, "lr_decay": 0.9, "lr_decay_every": 10000,
@@ -149,7 +151,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          num_scenes: int | None = None, variant: str = "cider", seed: int = 0,
          resume: bool = False, init_checkpoint=None, device: str = "auto", progress: bool = True,
          max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
-         self_weight: float = 0.1, self_sparse_weight: float = 1.0) -> dict:
+         self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
@@ -157,6 +159,12 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     self-supervised loss of ``cider adapt`` (:mod:`cider_pipeline.model.selfsup`) on a crop
     of one of their views to the supervised loss; ``self_sparse_weight`` weighs its SfM
     keypoint term (0: photometric and smoothness only).
+
+    ``real_val``: workspaces of real photos held out from training (``cider sfm`` outputs, no GT)
+    whose SfM keypoints choose ``best.pt`` instead of the synthetic validation: at every
+    validation, the share of their keypoints (2 crops per view, D = :data:`REAL_VAL_NUM_DEPTHS`)
+    whose predicted depth is within 1 % (:func:`cider_pipeline.adapt.validate`).  The synthetic
+    validation was a poor guide to real photos (docs/TRAINING.md).
     """
     from tqdm import tqdm
 
@@ -207,6 +215,30 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
             if len(d.usable) == 0:
                 raise CiderError(f"{p}: no view with overlapping sources for self-supervised batches")
             real.append(d)
+
+    real_samples = []
+    if real_val:
+        from ..adapt import AdaptData, confs as adapt_confs
+
+        c["real_val"] = [str(p) for p in real_val]
+        rc = dict(adapt_confs["default"], num_views=c["num_views"], num_depths=REAL_VAL_NUM_DEPTHS)
+        for p in real_val:
+            d = AdaptData(Path(p), rc)
+            if len(d.usable) == 0:
+                raise CiderError(f"{p}: no view with overlapping sources for --real-val")
+            real_samples.append((str(p), rc, d.validation_samples(sorted(d.usable), 2, seed)))
+
+    def validation() -> tuple[dict, float]:
+        """The synthetic validation, the real one, and the score that picks best.pt."""
+        v = evaluate(model, val_loader, c["num_depths"], dev) if val_loader is not None else {}
+        if not real_samples:
+            return {"val": v}, v.get("within_1", float("-inf"))
+        from ..adapt import validate
+
+        rv = {p: validate(model, smp, rc, dev) for p, rc, smp in real_samples}
+        n = sum(r["keypoints"] for r in rv.values())
+        score = sum(r["keypoint_within_1"] * r["keypoints"] for r in rv.values() if r["keypoints"]) / max(n, 1)
+        return {"val": v, "real_val": rv, "real_val_within_1": score}, score
 
     config = PRESETS[variant]
     model = CIDER(config)
@@ -278,14 +310,14 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 bar.set_postfix(loss=f"{ema:.4f}", w1=f"{m['within_1']:.2f}")
-            if val_loader is not None and it % c["val_every"] == 0:
-                v = evaluate(model, val_loader, c["num_depths"], dev)
-                log.write(json.dumps({"iter": it, "val": v}) + "\n")
+            if (val_loader is not None or real_samples) and it % c["val_every"] == 0:
+                rec, score = validation()
+                log.write(json.dumps({"iter": it, **rec}) + "\n")
                 log.flush()
-                if v.get("within_1", float("-inf")) > best:
-                    best = v["within_1"]
+                if score > best:
+                    best = score
                     save_checkpoint(run / "best.pt", model, config,
-                                    {"iteration": it, "val": v, "settings": json.loads(json.dumps(c))})
+                                    {"iteration": it, **rec, "settings": json.loads(json.dumps(c))})
             if it % c["save_every"] == 0:
                 _save_state(last, model, config, opt, sched, it, best, c)
             if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
@@ -294,15 +326,14 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
                 break
     bar.close()
     _save_state(last, model, config, opt, sched, it, best, c)
-    final = evaluate(model, val_loader, c["num_depths"], dev) if val_loader is not None else {}
+    final, score = validation() if (val_loader is not None or real_samples) else ({}, float("-inf"))
     if final:
-        log.write(json.dumps({"iter": it, "val": final}) + "\n")
-        if final.get("within_1", float("-inf")) > best or not (run / "best.pt").exists():
-            best = final.get("within_1", best)
-            save_checkpoint(run / "best.pt", model, config,
-                            {"iteration": it, "val": final, "settings": json.loads(json.dumps(c))})
-    else:
-        save_checkpoint(run / "best.pt", model, config, {"iteration": it, "settings": json.loads(json.dumps(c))})
+        log.write(json.dumps({"iter": it, **final}) + "\n")
+    if not final or score > best or not (run / "best.pt").exists():
+        best = score if final else best
+        save_checkpoint(run / "best.pt", model, config,
+                        {"iteration": it, **final, "settings": json.loads(json.dumps(c))})
+    final = final.get("val", {})
     log.close()
     return {"iterations": it, "best_val_within_1": best, "final_val": final,
             "seconds": time.time() - t_start, "run": str(run)}

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cider_pipeline.model.selfsup import (SelfSupWeights, best_k_mean, photometric_cost, photometric_loss,
+from cider_pipeline.model.selfsup import (SelfSupWeights, best_k_mean, keypoint_rel_errors, photometric_cost,
+                                          photometric_loss,
                                           selfsup_loss, smoothness_loss, sparse_loss, ssim, upsample_depth,
                                           warp_sources)
 from cider_pipeline.train.synthetic import SceneConfig, generate_scene
@@ -115,6 +116,9 @@ def test_sparse_loss_samples_the_depth_at_keypoints():
     expect = (0.0 + 0.5 / 2.5) / 2
     assert sparse_loss(d, [uv], [z]).item() == pytest.approx(expect, rel=1e-5)
     assert sparse_loss(d, [None], [None]).item() == 0.0
+    e = keypoint_rel_errors(d, [uv, None], [z, None])  # per keypoint, what --real-val counts
+    np.testing.assert_allclose(e.numpy(), [0.0, 0.2], atol=1e-6)
+    assert keypoint_rel_errors(d, [None], [None]).numel() == 0
 
 
 def test_selfsup_loss_weights_the_heads_and_the_terms(scene):

@@ -86,3 +86,43 @@ def test_self_supervised_batches_from_a_real_workspace_are_mixed_in(tmp_path):
     assert not torch.equal(weights[0][name], weights[1][name])   # the real batches changed the run
     for n, t in weights[1].items():                               # and it is still deterministic
         assert torch.equal(t, weights[2][n]), n
+
+
+def _workspace_with_keypoints(tmp_path):
+    """A `cider sfm`-like workspace (images, cams, pair, a sparse model) of a rendered scene."""
+    from cider_pipeline.io.images import write_image
+    from cider_pipeline.sfm import write_workspace_from_cameras
+    from cider_pipeline.train.synthetic import SceneConfig, generate_scene, sparse_points
+
+    scene = generate_scene(5, SceneConfig(num_views=4, width=128, height=96, rig="ring"))
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    paths = []
+    for i, img in enumerate(scene.images):
+        paths.append(photos / f"{i:03d}.png")
+        write_image(paths[-1], img)
+    P, vis = sparse_points(scene.depths, scene.cameras, stride=4)
+    write_workspace_from_cameras(tmp_path / "real", paths, scene.cameras, P, vis)
+    return tmp_path / "real"
+
+
+def test_real_val_keypoints_choose_best_pt(tmp_path, monkeypatch):
+    from cider_pipeline import adapt
+
+    real = _workspace_with_keypoints(tmp_path)
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=3, num_scenes=1, progress=False, real_val=[real])
+    log = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+    rv = [r for r in log if "real_val" in r]
+    assert rv and rv[-1]["iter"] == 3
+    r = rv[-1]["real_val"][str(real)]
+    assert r["keypoints"] > 50 and 0.0 <= r["keypoint_within_1"] <= 1.0
+    assert rv[-1]["real_val_within_1"] == r["keypoint_within_1"]
+    # best.pt is chosen by the real keypoints, not by the synthetic validation
+    monkeypatch.setitem(loop.confs, "tiny", {**loop.confs["tiny"], "val_every": 2})
+    shares = iter([0.2, 0.6, 0.3, 0.3])  # iterations 2, 4, 6 and the final validation (6)
+    monkeypatch.setattr(adapt, "validate", lambda *a, **k: {"keypoint_within_1": next(shares), "keypoints": 10})
+    run2 = tmp_path / "run2"
+    loop.main(run2, "tiny", iterations=6, num_scenes=1, progress=False, real_val=[real])
+    _, meta = load_checkpoint(run2 / "best.pt")
+    assert meta["extra"]["iteration"] == 4 and meta["extra"]["real_val_within_1"] == 0.6

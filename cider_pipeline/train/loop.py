@@ -258,6 +258,9 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         it, best = int(state["iteration"]), float(state["best_val"])
+        if state["settings"].get("real_val") != c.get("real_val"):
+            best = float("-inf")  # best.pt is now chosen by another yardstick: start its comparison afresh
+            logger.info("resuming with other --real-val workspaces: best.pt is chosen afresh")
         torch.set_rng_state(state["torch_rng"])
         np.random.seed((seed + it) % (2 ** 32))
         random.seed(seed + it)

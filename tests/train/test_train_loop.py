@@ -126,3 +126,18 @@ def test_real_val_keypoints_choose_best_pt(tmp_path, monkeypatch):
     loop.main(run2, "tiny", iterations=6, num_scenes=1, progress=False, real_val=[real])
     _, meta = load_checkpoint(run2 / "best.pt")
     assert meta["extra"]["iteration"] == 4 and meta["extra"]["real_val_within_1"] == 0.6
+
+
+def test_resuming_with_real_val_chooses_best_pt_afresh(tmp_path, monkeypatch):
+    from cider_pipeline import adapt
+
+    real = _workspace_with_keypoints(tmp_path)
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=2, num_scenes=1, progress=False)
+    state = torch.load(run / "last.pt", weights_only=True)
+    state["best_val"] = 0.99  # a synthetic best no real-keypoint share of this run would beat
+    torch.save(state, run / "last.pt")
+    monkeypatch.setattr(adapt, "validate", lambda *a, **k: {"keypoint_within_1": 0.1, "keypoints": 10})
+    loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, resume=True, real_val=[real])
+    _, meta = load_checkpoint(run / "best.pt")
+    assert meta["extra"]["iteration"] == 4 and meta["extra"]["real_val_within_1"] == 0.1

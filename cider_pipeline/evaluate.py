@@ -202,26 +202,14 @@ def angle_between_rotations(Ra, Rb) -> float:
 
 def match_names(names, gt_names) -> dict[str, str]:
     """``{name: gt_name}``: equal names, else equal file names, else equal stems (when unique)."""
-    names, gt_names = list(names), list(gt_names)
-    out: dict[str, str] = {}
-    gt_set = set(gt_names)
-    for n in names:
-        if n in gt_set:
-            out[n] = n
-    for key in (lambda s: Path(s).name, lambda s: Path(s).stem):
-        taken = set(out.values())
-        gt_by: dict[str, list[str]] = {}
-        for g in gt_names:
-            if g not in taken:
-                gt_by.setdefault(key(g), []).append(g)
-        est_by: dict[str, list[str]] = {}
-        for n in names:
-            if n not in out:
-                est_by.setdefault(key(n), []).append(n)
-        for k, ns in est_by.items():
-            if len(ns) == 1 and len(gt_by.get(k, [])) == 1:
-                out[ns[0]] = gt_by[k][0]
-    return out
+    from .utils import match_by_name
+
+    def name(s):
+        return Path(s).name
+
+    def stem(s):
+        return Path(s).stem
+    return match_by_name(names, gt_names, [(name, name), (stem, stem)])
 
 
 def _summary(values) -> dict:

@@ -549,25 +549,16 @@ def match_images_to_cameras(image_names, camera_names) -> tuple[dict[str, str], 
     camera named ``0001.jpg`` or ``0001``).  Returns ``({image: camera}, images without a
     camera, cameras without an image)``.  Two images that could take the same camera by stem
     (``a.png`` and ``a.jpg`` for camera ``a``), or two cameras with one stem, are an error."""
+    from .utils import match_by_name
+
     image_names = sorted(image_names)
     camera_names = sorted(camera_names)
-    cams = set(camera_names)
-    pairs = {s: s for s in image_names if s in cams}
-    used = set(pairs.values())
-    by_key: dict[str, list[str]] = {}
-    for c in camera_names:
-        if c not in used:
-            by_key.setdefault(_camera_key(c), []).append(c)
-    wanted: dict[str, list[str]] = {}
-    for s in image_names:
-        if s not in pairs and Path(s).stem in by_key:
-            wanted.setdefault(Path(s).stem, []).append(s)
-    for key, imgs in sorted(wanted.items()):
-        if len(by_key[key]) > 1 or len(imgs) > 1:
-            raise CiderError(f"images {', '.join(imgs)} and cameras {', '.join(by_key[key])} match only "
-                             "by stem and not one to one; rename the images or the cameras so that "
-                             "each image has its camera's name")
-        pairs[imgs[0]] = by_key[key][0]
+
+    def ambiguous(imgs, cams):
+        raise CiderError(f"images {', '.join(imgs)} and cameras {', '.join(cams)} match only "
+                         "by stem and not one to one; rename the images or the cameras so that "
+                         "each image has its camera's name")
+    pairs = match_by_name(image_names, camera_names, [(lambda s: Path(s).stem, _camera_key)], ambiguous)
     used = set(pairs.values())
     return (dict(sorted(pairs.items())), [s for s in image_names if s not in pairs],
             [c for c in camera_names if c not in used])

@@ -86,3 +86,31 @@ def file_fingerprint(path) -> str:
 
 def settings_hash(settings: dict) -> str:
     return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def match_by_name(names, targets, keys, on_ambiguous=None) -> dict[str, str]:
+    """Pair ``names`` with ``targets``: equal strings first, then for each ``(name_key,
+    target_key)`` of ``keys`` in turn, the still unpaired ones whose keys are equal, where that
+    pairing is one to one.  A key shared by several names or several targets pairs nothing, or
+    calls ``on_ambiguous(names, targets)`` (which may raise).  Returns ``{name: target}``.
+    """
+    names, targets = list(names), list(targets)
+    target_set = set(targets)
+    out = {n: n for n in names if n in target_set}
+    for name_key, target_key in keys:
+        taken = set(out.values())
+        by_target: dict[str, list[str]] = {}
+        for t in targets:
+            if t not in taken:
+                by_target.setdefault(target_key(t), []).append(t)
+        by_name: dict[str, list[str]] = {}
+        for n in names:
+            if n not in out:
+                by_name.setdefault(name_key(n), []).append(n)
+        for k in sorted(by_name):
+            ns, ts = by_name[k], by_target.get(k, [])
+            if len(ns) == 1 and len(ts) == 1:
+                out[ns[0]] = ts[0]
+            elif ts and on_ambiguous is not None:
+                on_ambiguous(ns, ts)
+    return out

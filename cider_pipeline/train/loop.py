@@ -134,14 +134,27 @@ def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: 
 
 
 def _self_supervised_loss(model, real: list, seed: int, it: int, num_depths: int, dev):
-    """The self-supervised loss on a crop of a real workspace view (chosen from seed and iteration)."""
+    """The self-supervised loss on a crop of a real workspace view (chosen from seed and iteration).
+
+    Batch norm runs on its running statistics here and does not update them (as in ``cider
+    adapt``): a real batch in training mode moved them away from the synthetic data's and cost the
+    held-out temple 9 points (docs/TRAINING.md, run mix1).
+    """
     from ..adapt import self_supervised_loss
 
     rng = np.random.default_rng([seed, it, 1])
     data = real[int(rng.integers(len(real)))]
     views = sorted(data.usable)
     b = data.sample(views[int(rng.integers(len(views)))], rng)
-    _, loss, terms = self_supervised_loss(model, b, data.c, num_depths, dev)
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    modes = [m.training for m in bns]
+    for m in bns:
+        m.eval()
+    try:
+        _, loss, terms = self_supervised_loss(model, b, data.c, num_depths, dev)
+    finally:
+        for m, mode in zip(bns, modes):
+            m.training = mode
     return loss, terms
 
 

@@ -141,3 +141,21 @@ def test_resuming_with_real_val_chooses_best_pt_afresh(tmp_path, monkeypatch):
     loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, resume=True, real_val=[real])
     _, meta = load_checkpoint(run / "best.pt")
     assert meta["extra"]["iteration"] == 4 and meta["extra"]["real_val_within_1"] == 0.1
+
+
+def test_self_supervised_batches_leave_batch_norm_statistics_alone(tmp_path):
+    from cider_pipeline.adapt import AdaptData, confs
+    from cider_pipeline.model import CIDER
+
+    real = _workspace_with_keypoints(tmp_path)
+    data = AdaptData(real, dict(confs["default"], crop=[64, 64], num_views=3))
+    model = CIDER()
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+    loss, _ = loop._self_supervised_loss(model, [data], 0, 3, 16, "cpu")
+    loss.backward()
+    assert all(m.training for m in model.modules())  # back in training mode
+    for k, v in model.state_dict().items():
+        if "running" in k:
+            assert torch.equal(v, before[k]), k
+    assert model.feature.layers[0][0].weight.grad is not None  # and it still trains the weights

@@ -240,10 +240,14 @@ def split_views(usable: list[int], fraction: float) -> tuple[list[int], list[int
 
 # --- the loop ---------------------------------------------------------------------------------
 
+def batchnorm_modules(model) -> list:
+    """The model's batch-norm layers."""
+    return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
 def _freeze_bn(model) -> None:
-    for m in model.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.eval()
+    for m in batchnorm_modules(model):
+        m.eval()
 
 
 def _weights(c: dict):

@@ -769,17 +769,20 @@ def hull_counts(points, masks_and_cams, tolerance_px: int = 0) -> tuple[np.ndarr
     of another size than its mask is rescaled to the mask.  ``tolerance_px``: dilate each mask
     by a disc of this radius (mask pixels) first.
     """
+    n_img, (n_mask,) = _hull_counts(points, masks_and_cams, (tolerance_px,))
+    return n_img, n_mask
+
+
+def _hull_counts(points, masks_and_cams, tolerances) -> tuple[np.ndarray, list[np.ndarray]]:
+    """:func:`hull_counts` for several tolerances at once (each point projected once per view)."""
     import cv2
 
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     items = masks_and_cams.values() if isinstance(masks_and_cams, dict) else masks_and_cams
     n_img = np.zeros(len(P), np.int64)
-    n_mask = np.zeros(len(P), np.int64)
+    n_mask = [np.zeros(len(P), np.int64) for _ in tolerances]
     for cam, mask in items:
         mask = np.asarray(mask, bool)
-        if tolerance_px > 0:
-            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * tolerance_px + 1, 2 * tolerance_px + 1))
-            mask = cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
         H, W = mask.shape
         if (cam.width, cam.height) != (W, H):
             cam = cam.resized_to(W, H)
@@ -789,11 +792,15 @@ def hull_counts(points, masks_and_cams, tolerance_px: int = 0) -> tuple[np.ndarr
             row = np.floor(uv[:, 1])
         inside = (z > 0) & np.isfinite(col) & np.isfinite(row) & (col >= 0) & (row >= 0) & (col < W) & (row < H)
         n_img += inside
+        where = np.nonzero(inside)[0]
         ci = col[inside].astype(np.int64)
         ri = row[inside].astype(np.int64)
-        hit = np.zeros(len(P), bool)
-        hit[np.nonzero(inside)[0]] = mask[ri, ci]
-        n_mask += hit
+        for tol, count in zip(tolerances, n_mask):
+            m = mask
+            if tol > 0:
+                disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * tol + 1, 2 * tol + 1))
+                m = cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
+            count[where] += m[ri, ci]
     return n_img, n_mask
 
 
@@ -819,16 +826,13 @@ def eval_cloud(points, reference_points, threshold: float, masks_and_cams=None,
         "max_dist": max_dist,
     }
     if masks_and_cams is not None:
-        if not isinstance(masks_and_cams, dict):
-            masks_and_cams = list(masks_and_cams)  # read twice below
-        n_img, n_mask = hull_counts(P, masks_and_cams)
+        n_img, (n_mask, n_mask_t) = _hull_counts(P, masks_and_cams, (0, hull_tolerance_px))
         seen = n_img > 0
         out["hull_seen"] = float(np.mean(seen)) if len(P) else None
         out["hull_precision"] = float(np.mean(seen & (n_mask == n_img))) if len(P) else None
         out["hull_precision_majority"] = float(np.mean(seen & (2 * n_mask > n_img))) if len(P) else None
-        n_img_t, n_mask_t = hull_counts(P, masks_and_cams, hull_tolerance_px)
         out["hull_tolerance_px"] = int(hull_tolerance_px)
-        out["hull_precision_tol"] = float(np.mean((n_img_t > 0) & (n_mask_t == n_img_t))) if len(P) else None
+        out["hull_precision_tol"] = float(np.mean(seen & (n_mask_t == n_img))) if len(P) else None
     return out
 
 

@@ -140,13 +140,13 @@ def _self_supervised_loss(model, real: list, seed: int, it: int, num_depths: int
     adapt``): a real batch in training mode moved them away from the synthetic data's and cost the
     held-out temple 9 points (docs/TRAINING.md, run mix1).
     """
-    from ..adapt import self_supervised_loss
+    from ..adapt import batchnorm_modules, self_supervised_loss
 
     rng = np.random.default_rng([seed, it, 1])
     data = real[int(rng.integers(len(real)))]
     views = sorted(data.usable)
     b = data.sample(views[int(rng.integers(len(views)))], rng)
-    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    bns = batchnorm_modules(model)
     modes = [m.training for m in bns]
     for m in bns:
         m.eval()

@@ -102,6 +102,7 @@ def child(args) -> dict:
     torch.manual_seed(0)
     model = CIDER(PRESETS[args.model])
     model = for_inference(model.eval(), channels_last_3d=not args.no_channels_last).to(dev)
+    model.regularization.depth_slab = args.depth_slab
     w, h = (int(x) for x in args.size.split("x"))
 
     def run(inp, D):
@@ -130,7 +131,7 @@ def child(args) -> dict:
     res = {"model": args.model, "size": args.size, "num_depths": args.num_depths, "views": args.views,
            "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-           "conv_flops": flops, "channels_last": not args.no_channels_last}
+           "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab}
     res["forward_rss"] = res["peak_rss"] - base_rss
     if dev.type == "cuda":
         res["peak_gpu"] = torch.cuda.max_memory_allocated()
@@ -165,6 +166,8 @@ def run_child(model, size, D, args) -> dict:
            "--threads", str(args.threads)]
     if args.no_channels_last:
         cmd.append("--no-channels-last")
+    if args.depth_slab is not None:
+        cmd += ["--depth-slab", str(args.depth_slab)]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
@@ -356,6 +359,9 @@ def main(argv=None) -> None:
     a.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     a.add_argument("--device", default="cpu")
     a.add_argument("--no-channels-last", action="store_true")
+    a.add_argument("--depth-slab", type=int, default=None,
+                   help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
+                        "the network's default_depth_slab)")
     a.add_argument("--out", default=None, help="JSON output path")
     c = sub.add_parser("_child")
     c.add_argument("--model")
@@ -366,6 +372,7 @@ def main(argv=None) -> None:
     c.add_argument("--threads", type=int, default=0)
     c.add_argument("--device", default="cpu")
     c.add_argument("--no-channels-last", action="store_true")
+    c.add_argument("--depth-slab", type=int, default=None)
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
     f.add_argument("workspace")
     f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")

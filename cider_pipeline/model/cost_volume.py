@@ -39,7 +39,8 @@ def group_correlation(ref_feat: Tensor, warped: Tensor, groups: int) -> Tensor:
 def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor]],
                       K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                       K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor,
-                      similarity: str = "agc", groups: int = 8, depth_chunk: Optional[int] = None) -> Tensor:
+                      similarity: str = "agc", groups: int = 8, depth_chunk: Optional[int] = None,
+                      as_chunks: bool = False) -> Union[Tensor, list[Tensor]]:
     """Plane-sweep cost volume of the reference view.
 
     Args:
@@ -60,6 +61,11 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
         groups: G for ``'agc'``.
         depth_chunk: planes warped at a time on the no-gradient path (default
             :func:`default_depth_chunk`).
+        as_chunks: return the volume as a list of consecutive depth chunks
+            (dim 2) instead of one tensor, so that a consumer can free the
+            planes it is done with (the streamed inference of
+            :class:`~.network.CostRegularization`).  Their concatenation is the
+            tensor otherwise returned.
 
     Without gradients (inference) the volume is built by :func:`_cost_volume_lowmem`: planes
     in chunks, in-place accumulation, output in channels-last-3D layout; with gradients by
@@ -84,7 +90,10 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
         or any(m.requires_grad for m in (K_ref, R_ref, t_ref, K_src, R_src, t_src)))
     if not needs_grad and similarity in ("agc", "variance"):
         return _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths,
-                                   similarity, groups, depth_chunk)
+                                   similarity, groups, depth_chunk, as_chunks)
+    if as_chunks:
+        return [build_cost_volume(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths,
+                                  similarity, groups)]
 
     if similarity == "agc":
         acc = None
@@ -119,7 +128,7 @@ def default_depth_chunk(num_depths: int, channels: int, out_channels: int) -> in
 
 
 def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths,
-                        similarity, groups, depth_chunk):
+                        similarity, groups, depth_chunk, as_chunks=False):
     """The inference path of :func:`build_cost_volume` (no autograd).
 
     The output (B, G or C, D, H, W) is allocated once in channels-last-3D layout (what the
@@ -134,8 +143,12 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
     out_c = groups if similarity == "agc" else C
     if depth_chunk is None:
         depth_chunk = default_depth_chunk(D, C, out_c if similarity == "agc" else C // 4)
-    out = torch.empty((B, out_c, D, H, W), dtype=ref_feat.dtype, device=ref_feat.device,
-                      memory_format=torch.channels_last_3d)
+    def empty(planes):
+        return torch.empty((B, out_c, planes, H, W), dtype=ref_feat.dtype, device=ref_feat.device,
+                           memory_format=torch.channels_last_3d)
+
+    out = None if as_chunks else empty(D)
+    chunks = []
     ref_vol = ref_feat.unsqueeze(2)
     per = C // groups if similarity == "agc" else 1
     for d0 in range(0, D, depth_chunk):
@@ -154,7 +167,12 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
                 else:
                     acc.add_(corr)
                 del corr
-            out[:, :, d0:d1] = acc.div_(per).div_(S)
+            acc.div_(per).div_(S)
+            if as_chunks:
+                chunks.append(empty(d1 - d0).copy_(acc))
+            else:
+                out[:, :, d0:d1] = acc
+            del acc
         else:
             vol_sum = ref_vol.expand(B, C, d1 - d0, H, W).clone()
             vol_sq = vol_sum * vol_sum
@@ -167,6 +185,9 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
             n = S + 1
             vol_sum.div_(n)
             vol_sq.div_(n).sub_(vol_sum.mul_(vol_sum))
-            out[:, :, d0:d1] = vol_sq
+            if as_chunks:
+                chunks.append(empty(d1 - d0).copy_(vol_sq))
+            else:
+                out[:, :, d0:d1] = vol_sq
             del vol_sum, vol_sq
-    return out
+    return chunks if as_chunks else out

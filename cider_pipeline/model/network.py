@@ -15,6 +15,7 @@ No I/O happens here; see :mod:`.checkpoint` for saving/loading.
 
 from __future__ import annotations
 
+import itertools
 from typing import Optional, Union
 
 import torch
@@ -62,6 +63,21 @@ class DeconvBn3d(nn.Module):
     def forward(self, x: Tensor, size: torch.Size) -> Tensor:
         return self.bn(self.deconv(x, output_size=list(size)))
 
+    def depth_slabs(self, x: Tensor, size: torch.Size, slab: int):
+        """Yield ``(d0, d1, out[:, :, d0:d1])`` of :meth:`forward`, ``slab`` output planes at a time.
+
+        Output plane o of a stride-2, padding-1, 3-tap transposed conv sums input planes
+        ceil((o-1)/2) .. floor((o+1)/2); each slab convolves just those (eval mode only: the
+        BatchNorm must act per channel, not on slab statistics).
+        """
+        D, Din = size[0], x.shape[2]
+        slab = max(slab, 2 * _planes_for_fast_conv(x, x.shape[1], x.shape[3]))  # input planes: about slab / 2
+        for d0, d1 in _slab_bounds(D, slab):
+            i0, i1 = d0 // 2, min(Din, d1 // 2 + 1)
+            # the local output starts at global plane 2*i0; output_padding 1 in depth gives 2 * (i1 - i0) planes
+            out = self.bn(self.deconv(x[:, :, i0:i1], output_size=[2 * (i1 - i0), *size[1:]]))
+            yield d0, d1, out[:, :, d0 - 2 * i0:d1 - 2 * i0]
+
 
 class FeatureNet(nn.Module):
     """Layers 1-8: channels 8, 8, 16, 16, 16, 32, 32, 32; layers 3 and 6 stride 2.
@@ -105,6 +121,33 @@ class ResidualBlock3D(nn.Module):
         y = self.conv10(self.conv9(x))
         return self.conv12(self.conv11(y)).add_(y)      # in place: the sum's backward needs no input
 
+    def streamed(self, holder: list, slab: int) -> Tensor:
+        """Inference: :meth:`forward` on the tensor in ``holder`` (emptied), in depth slabs.
+
+        ``holder`` holds the cost volume as a tensor or as a list of depth chunks (see
+        ``build_cost_volume(as_chunks=True)``).  Layers 9-10 run slab by slab into the output,
+        freeing each chunk of the input once no slab needs it; layers 11-12 run slab by slab
+        with the sum written back into the same tensor.  The working memory is one C-channel
+        volume plus a chunk of the input plus a few slabs.
+        """
+        x = _Planes(holder.pop())      # the cost volume's chunks are freed as the slabs pass them
+        B, _, D, H, W = x.shape
+        # torch.empty only reserves: y's pages are touched slab by slab while x's chunks are freed
+        y = torch.empty((B, self.conv10[0].out_channels, D, H, W), dtype=x.dtype,
+                        device=x.device, memory_format=x.memory_format)
+        for d0, d1, h in _depth_slabs((self.conv9, self.conv10), x, slab):
+            y[:, :, d0:d1] = h
+        del x, h
+        pending = None
+        # each slab reads y two planes beyond its own: write a slab only after the next one is computed
+        for d0, d1, h in _depth_slabs((self.conv11, self.conv12), y, slab):
+            h.add_(y[:, :, d0:d1])
+            if pending is not None:
+                y[:, :, pending[0]:pending[1]] = pending[2]
+            pending = (d0, d1, h)
+        y[:, :, pending[0]:pending[1]] = pending[2]
+        return y
+
 
 class UNet3D(nn.Module):
     """Six-layer 3D U-Net / hourglass (layers 13-18, resp. 19-24).
@@ -131,6 +174,17 @@ class UNet3D(nn.Module):
         del c2, c4
         return F.relu_(self.conv6(c5, x.shape[2:]).add_(x))
 
+    def streamed(self, x: Tensor, slab: int) -> Tensor:
+        """Inference: :meth:`forward` with the last layer (full resolution) run in depth slabs
+        and its sum written into ``x`` (overwritten; it is also returned)."""
+        c2 = self.conv2(self.conv1(x))
+        c4 = self.conv4(self.conv3(c2))
+        c5 = F.relu_(self.conv5(c4, c2.shape[2:]).add_(c2))
+        del c2, c4
+        for d0, d1, h in self.conv6.depth_slabs(c5, x.shape[2:], slab):
+            F.relu_(x[:, :, d0:d1].add_(h))
+        return x
+
 
 class CostRegularization(nn.Module):
     """Residual block, 1 or 2 cascaded U-Nets and one head after each stage.
@@ -144,13 +198,44 @@ class CostRegularization(nn.Module):
         self.res = ResidualBlock3D(cin, c)
         self.unets = nn.ModuleList(UNet3D(c, *unet_channels) for _ in range(num_unets))
         self.heads = nn.ModuleList(nn.Conv3d(c, 1, 3, padding=1, bias=False) for _ in range(num_unets + 1))
+        #: depth planes per slab of the streamed inference path (None: :func:`default_depth_slab`;
+        #: 0: no streaming, the whole volume layer by layer as in training)
+        self.depth_slab: Optional[int] = None
 
-    def forward(self, cost: Tensor, all_heads: bool = True) -> list[Tensor]:
-        """(B, Cin, D, H, W) -> list of (B, D, H, W) logits, one per head (or only the last)."""
+    def streams(self) -> bool:
+        """Whether :meth:`forward` takes the streamed inference path now (eval mode, no gradients)."""
+        return not self.training and not torch.is_grad_enabled() and self.depth_slab != 0
+
+    def forward(self, cost: Union[Tensor, list], all_heads: bool = True) -> list[Tensor]:
+        """(B, Cin, D, H, W) -> list of (B, D, H, W) logits, one per head (or only the last).
+
+        ``cost`` may be handed over in a one-element list, which is emptied: in inference the
+        volume is then freed as the residual block reads it.  The list's element may itself be
+        a list of depth chunks (``build_cost_volume(as_chunks=True)``), freed one by one.  In eval mode without
+        gradients the full-resolution layers run in depth slabs of :attr:`depth_slab` planes
+        (:meth:`ResidualBlock3D.streamed`, :meth:`UNet3D.streamed`): the same values
+        (``tests/model/test_model_network.py``), about 2.5 x less working memory.
+        """
+        holder = cost if isinstance(cost, list) else [cost]
+        cost = None
         if self.heads[-1].weight.is_contiguous(memory_format=torch.channels_last_3d) \
-                and not self.heads[-1].weight.is_contiguous():
-            cost = cost.contiguous(memory_format=torch.channels_last_3d)  # see optimize.channels_last
-        x = self.res(cost)
+                and not self.heads[-1].weight.is_contiguous():               # see optimize.channels_last
+            if isinstance(holder[0], list):
+                holder.append([c.contiguous(memory_format=torch.channels_last_3d) for c in holder.pop()])
+            else:
+                holder[0] = holder[0].contiguous(memory_format=torch.channels_last_3d)
+        if self.streams():
+            slab = self.depth_slab or default_depth_slab(_Planes.depth_of(holder[0]))
+            x = self.res.streamed(holder, slab)
+            outs = []
+            for i, unet in enumerate(self.unets):
+                if all_heads:
+                    outs.append(self.heads[i](x).squeeze(1))
+                x = unet.streamed(x, slab)
+            outs.append(self.heads[-1](x).squeeze(1))
+            return outs
+        x = holder.pop()
+        x = self.res(torch.cat(x, dim=2) if isinstance(x, list) else x)
         outs = []
         for i, unet in enumerate(self.unets):
             if all_heads:
@@ -158,6 +243,98 @@ class CostRegularization(nn.Module):
             x = unet(x)
         outs.append(self.heads[-1](x).squeeze(1))
         return outs
+
+
+def default_depth_slab(num_depths: int) -> int:
+    """Depth planes per slab of the streamed inference: 1/16 of the volume, at least 8 planes
+    (the halo recomputed per slab is 4 planes for a pair of layers)."""
+    return max(8, -(-num_depths // 16))
+
+
+#: PyTorch's CPU convolution uses oneDNN only when batch x channels x the first two spatial sizes
+#: of the input exceed this (``use_mkldnn`` in ATen's Convolution.cpp); below it a much slower
+#: native kernel runs (6 x on a 10-plane slab).  Slabs are made at least this large on the CPU.
+_MKLDNN_MIN_ELEMENTS = 20480
+
+
+def _planes_for_fast_conv(x: Tensor, channels: int, rows: int) -> int:
+    """Fewest input depth planes for which a CPU convolution of ``x``'s slabs runs in oneDNN."""
+    if x.device.type != "cpu":
+        return 1
+    return _MKLDNN_MIN_ELEMENTS // (x.shape[0] * channels * rows) + 1
+
+
+def _slab_bounds(D: int, slab: int) -> list[tuple[int, int]]:
+    """[d0, d1) of consecutive slabs of ``slab`` planes; a shorter remainder joins the last one."""
+    bounds = [(d0, min(D, d0 + slab)) for d0 in range(0, D, slab)]
+    if len(bounds) > 1 and bounds[-1][1] - bounds[-1][0] < slab:
+        bounds[-2:] = [(bounds[-2][0], D)]
+    return bounds
+
+
+def _memory_format(x: Tensor) -> torch.memory_format:
+    return torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) \
+        and not x.is_contiguous() else torch.contiguous_format
+
+
+class _Planes:
+    """A (B, C, D, H, W) volume held as consecutive depth chunks, each dropped once released."""
+
+    def __init__(self, chunks: Union[Tensor, list]):
+        self.chunks = [chunks] if torch.is_tensor(chunks) else list(chunks)
+        first = self.chunks[0]
+        self.ends = list(itertools.accumulate(c.shape[2] for c in self.chunks))
+        self.shape = (*first.shape[:2], self.ends[-1], *first.shape[3:])
+        self.dtype, self.device, self.memory_format = first.dtype, first.device, _memory_format(first)
+
+    @staticmethod
+    def depth_of(x: Union[Tensor, list]) -> int:
+        return x.shape[2] if torch.is_tensor(x) else sum(c.shape[2] for c in x)
+
+    def get(self, lo: int, hi: int) -> Tensor:
+        """Planes [lo, hi): a view when they lie in one chunk, else a concatenation."""
+        pieces, start = [], 0
+        for c, end in zip(self.chunks, self.ends):
+            if end > lo and start < hi:
+                pieces.append(c[:, :, max(lo, start) - start:min(hi, end) - start])
+            start = end
+        return pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=2)
+
+    def release_below(self, d: int) -> None:
+        """Drop the chunks that end at or before plane ``d``."""
+        for i, end in enumerate(self.ends):
+            if end <= d:
+                self.chunks[i] = None
+
+
+def _depth_slabs(layers, x: Union[Tensor, _Planes], slab: int):
+    """Yield ``(d0, d1, y[:, :, d0:d1])`` of ``y = layers[-1](...layers[0](x))``, slab by slab.
+
+    Every layer is a stride-1 3x3x3 convolution with zero padding 1 (plus pointwise work), so
+    a layer applied to planes [lo, hi) of its input is exact on [lo + 1, hi - 1), and also at
+    lo = 0 and hi = D, where the volume's own zero padding is what the slab's padding supplies.
+    Each slab therefore reads ``len(layers)`` planes of context on each side.  ``x`` may be a
+    :class:`_Planes`, whose chunks are released as soon as no later slab reads them.
+    """
+    if torch.is_tensor(x):
+        x = _Planes(x)
+    D = x.shape[2]
+    n = len(layers)
+    if slab < n:
+        raise ValueError(f"depth slab must be at least {n} planes, got {slab}")
+    rows = x.shape[3]
+    slab = max([slab] + [_planes_for_fast_conv(x, layer[0].in_channels, rows) for layer in layers])
+    for d0, d1 in _slab_bounds(D, slab):
+        lo, hi = max(0, d0 - n), min(D, d1 + n)
+        x.release_below(lo)
+        h = x.get(lo, hi)
+        for layer in layers:
+            h = layer(h)
+            nlo = lo if lo == 0 else lo + 1
+            nhi = hi if hi == D else hi - 1
+            h = h[:, :, nlo - lo:h.shape[2] - (hi - nhi)]
+            lo, hi = nlo, nhi
+        yield d0, d1, h[:, :, d0 - lo:d1 - lo]
 
 
 def _bounds(x: Union[Tensor, Number], B: int, dtype: torch.dtype, device: torch.device, name: str) -> Tensor:
@@ -191,13 +368,15 @@ class CIDER(nn.Module):
         self.regularization = CostRegularization(cfg.cost_channels, cfg.base_channels, cfg.unet_channels,
                                                  num_unets=2 if cfg.filtering == "cascade" else 1)
 
-    def cost_volume(self, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_values: Tensor) -> Tensor:
+    def cost_volume(self, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_values: Tensor,
+                    as_chunks: bool = False) -> Union[Tensor, list[Tensor]]:
         """Normalise the images, extract features and build the cost volume of view 0.
 
         Arguments as in :meth:`forward` (``K`` at image resolution, scaled
         here by 1/4 for the features) plus ``depth_values`` (B, D) or (B, D,
         h, w). Returns (B, G, D, h, w) for ``agc``, (B, 32, D, h, w) for
-        ``variance``. No input validation (done by :meth:`forward`).
+        ``variance`` (with ``as_chunks``: a list of consecutive depth chunks of it, see
+        :func:`~.cost_volume.build_cost_volume`). No input validation (done by :meth:`forward`).
         """
         cfg = self.config
         p = next(self.parameters())
@@ -211,7 +390,7 @@ class CIDER(nn.Module):
         t = t.to(device=device, dtype=dtype)
         return build_cost_volume(feats[:, 0], feats[:, 1:], Kf[:, 0], R[:, 0], t[:, 0],
                                  Kf[:, 1:], R[:, 1:], t[:, 1:], depth_values.to(device=device, dtype=dtype),
-                                 similarity=cfg.similarity, groups=cfg.groups)
+                                 similarity=cfg.similarity, groups=cfg.groups, as_chunks=as_chunks)
 
     def forward(self, images: Tensor, K: Tensor, R: Tensor, t: Tensor,
                 depth_min: Union[Tensor, Number], depth_max: Union[Tensor, Number], num_depths: int,
@@ -265,7 +444,8 @@ class CIDER(nn.Module):
             raise ValueError("depth range must satisfy 0 < depth_min < depth_max")
 
         depth_values = depth_hypotheses(dmin, dmax, D, inverse=cfg.inverse)
-        cost = self.cost_volume(images, K, R, t, depth_values)
+        # handed over in a list: the regularisation frees the volume as it reads it
+        cost = [self.cost_volume(images, K, R, t, depth_values, as_chunks=self.regularization.streams())]
         logits = self.regularization(cost, all_heads=all_heads)
         depths = []
         prob = k = None

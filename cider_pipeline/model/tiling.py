@@ -30,9 +30,11 @@ from .network import normalize_images
 from .regression import confidence_from_prob, regress_depth
 
 #: Working memory of the no-grad forward per feature pixel and depth plane, in bytes (float32,
-#: CPU, measured as the peak RSS growth of ``benchmarks/speed.py inference`` divided by
-#: h * w * D, rounded up; see docs/BENCHMARKS.md).  Keys: the config's similarity.
-BYTES_PER_VOXEL = {"agc": 300, "variance": 400}
+#: CPU, the streamed regularisation; measured as the peak RSS growth of ``benchmarks/speed.py
+#: inference`` divided by h * w * D: 98 (AGC models) and 216 (variance) at 1600x1200, D = 192,
+#: up to 163 for AGC at 640x480, D = 96, feature net included; see docs/BENCHMARKS.md).
+#: Keys: the config's similarity.
+BYTES_PER_VOXEL = {"agc": 160, "variance": 300}
 #: Feature net working memory per feature pixel and view when all views run as one batch.
 FEATURE_NET_BYTES = 1536   # two 8-channel full-resolution layers (16 image pixels each) + the input
 #: Smallest tile core (feature pixels) tried before giving up.
@@ -120,10 +122,9 @@ def tiled_forward(model, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_
             Kt[:, 0, 2] -= x0 * Kt[:, 2, 2]
             Kt[:, 1, 2] -= y0 * Kt[:, 2, 2]
             ref = feats[0][:, :, y0:y1, x0:x1]
-            cost = build_cost_volume(ref, srcs, Kt, R[:, 0], t[:, 0], Kf[:, 1:], R[:, 1:], t[:, 1:],
-                                     depth_values, similarity=cfg.similarity, groups=cfg.groups)
-            logits = model.regularization(cost, all_heads=False)[-1]
-            del cost
+            cost = [build_cost_volume(ref, srcs, Kt, R[:, 0], t[:, 0], Kf[:, 1:], R[:, 1:], t[:, 1:],
+                                      depth_values, similarity=cfg.similarity, groups=cfg.groups)]
+            logits = model.regularization(cost, all_heads=False)[-1]   # empties the list
             prob = F.softmax(logits, dim=1)
             del logits
             d, k = regress_depth(prob, dmin, dmax, inverse=cfg.inverse)

@@ -180,3 +180,145 @@ def test_cost_volume_plumbing_puts_the_true_plane_at_the_best_hypothesis(preset)
         expected = (f * f).view(B, cfg.groups, 32 // cfg.groups, H // 4, -1).mean(2)
         torch.testing.assert_close(c[:, :, 2], expected, rtol=1e-4, atol=1e-5)
         assert (c[:, :, 0] - expected).abs().max() > 0.1
+
+
+def _random_bn_stats(model, seed=0):
+    """Non-trivial eval statistics, so the folded / per-slab BatchNorm is really exercised."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.weight.shape, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.bias.shape, generator=g) * 0.1)
+    return model
+
+
+@pytest.fixture
+def exact_slabs(monkeypatch):
+    """Slabs as requested: no enlarging for oneDNN's size rule (the tests' volumes are small)."""
+    from cider_pipeline.model import network
+    monkeypatch.setattr(network, "_MKLDNN_MIN_ELEMENTS", 0)
+
+
+@pytest.mark.parametrize("preset", ["cider", "base"])
+@pytest.mark.parametrize("D,slab,n_slabs", [(17, 2, 8), (17, 3, 5), (24, 8, 3), (5, 4, 1), (9, 100, 1)])
+def test_streamed_regularisation_equals_the_plain_path(exact_slabs, preset, D, slab, n_slabs):
+    """Eval mode without gradients runs the full-resolution layers in depth slabs: same logits
+    (float64: to rounding) for every head, slabs that do not divide D (the remainder joins the
+    last slab) and a slab larger than the volume."""
+    torch.manual_seed(0)
+    model = _random_bn_stats(CIDER(PRESETS[preset])).double().eval()
+    reg = model.regularization
+    cin = model.config.cost_channels
+    cost = torch.randn(2, cin, D, 7, 5, dtype=torch.float64)      # odd H, W and B = 2
+    with torch.enable_grad():                                       # gradients on: the plain path
+        plain = [x.detach() for x in reg(cost.clone().requires_grad_(), all_heads=True)]
+    reg.depth_slab = slab
+    calls = {"conv9": 0, "conv6": 0}
+    hooks = [reg.res.conv9.register_forward_hook(lambda *a: calls.__setitem__("conv9", calls["conv9"] + 1)),
+             reg.unets[-1].conv6.deconv.register_forward_hook(
+                 lambda *a: calls.__setitem__("conv6", calls["conv6"] + 1))]
+    with torch.no_grad():
+        streamed = reg([cost.clone()], all_heads=True)
+        # the same volume handed over as uneven depth chunks (as build_cost_volume(as_chunks=True) gives)
+        sizes = [D // 3, D - D // 3 - 1, 1] if D >= 3 else [D]
+        chunked = reg([list(cost.clone().split(sizes, dim=2))], all_heads=True)
+    for a, b in zip(chunked, streamed):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for hk in hooks:
+        hk.remove()
+    assert calls == {"conv9": 2 * n_slabs, "conv6": 2 * n_slabs}
+    assert len(streamed) == len(plain) == model.config.num_heads
+    for a, b in zip(streamed, plain):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(exact_slabs):
+    """What `cider depth` runs (BatchNorm folded, channels-last 3D, float32, default slabs)
+    against the unoptimised network with gradients on."""
+    from cider_pipeline.model.optimize import for_inference
+    torch.manual_seed(0)
+    model = _random_bn_stats(CIDER(PRESETS["cider"])).eval()
+    fast = for_inference(model)
+    images, K, R, t, dmin, dmax, _ = scene(N=3, H=32, W=40)
+    with torch.enable_grad():
+        ref = model(images, K, R, t, dmin, dmax, 40)
+    fast.regularization.depth_slab = 8           # 5 slabs
+    with torch.no_grad():
+        out = fast(images, K, R, t, dmin, dmax, 40)
+    torch.testing.assert_close(out["prob"], ref["prob"].detach(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out["depth"], ref["depth"].detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_handed_over_cost_volume_is_freed_before_the_regularisation_goes_on(exact_slabs):
+    import weakref
+    torch.manual_seed(0)
+    model = CIDER(PRESETS["cider"]).eval()
+    reg = model.regularization
+    cost = torch.randn(1, model.config.cost_channels, 12, 6, 6)
+    ref = weakref.ref(cost)
+    alive_at_layer11 = []
+    handle = reg.res.conv11.register_forward_hook(lambda m, i, o: alive_at_layer11.append(ref() is not None))
+    holder = [cost]
+    del cost
+    with torch.no_grad():
+        reg(holder, all_heads=False)
+    handle.remove()
+    assert holder == [] and alive_at_layer11 and not any(alive_at_layer11)
+
+
+def test_streamed_slab_smaller_than_its_context_is_refused():
+    from cider_pipeline.model.network import _depth_slabs
+    conv = torch.nn.Conv3d(1, 1, 3, padding=1)
+    with pytest.raises(ValueError, match="at least 2"):
+        list(_depth_slabs((conv, conv), torch.zeros(1, 1, 6, 3, 3), 1))
+
+
+def test_cpu_slabs_are_enlarged_to_what_onednn_accepts():
+    """ATen runs a CPU convolution in oneDNN only above 20480 = B * C * D * H input elements;
+    slabs are made at least that large, and the remainder joins the last slab."""
+    from cider_pipeline.model.network import _planes_for_fast_conv, _slab_bounds
+    x = torch.zeros(1, 8, 96, 120, 4)
+    p = _planes_for_fast_conv(x, 8, 120)
+    assert 8 * 120 * p > 20480 >= 8 * 120 * (p - 1)
+    assert _slab_bounds(17, 4) == [(0, 4), (4, 8), (8, 12), (12, 17)]
+    assert _slab_bounds(16, 4)[-1] == (12, 16) and _slab_bounds(3, 8) == [(0, 3)]
+
+
+def test_cost_chunks_are_freed_as_the_slabs_pass_them(exact_slabs):
+    import weakref
+    torch.manual_seed(0)
+    model = CIDER(PRESETS["cider"]).eval()
+    reg = model.regularization
+    reg.depth_slab = 4
+    chunks = list(torch.randn(1, model.config.cost_channels, 24, 6, 6).split(8, dim=2))
+    refs = [weakref.ref(c) for c in chunks]
+    alive = []                     # per conv9 call: which chunks still exist
+    handle = reg.res.conv9.register_forward_hook(lambda m, i, o: alive.append([r() is not None for r in refs]))
+    holder = [chunks]
+    del chunks
+    with torch.no_grad():
+        reg(holder, all_heads=False)
+    handle.remove()
+    assert len(alive) == 6 and alive[0] == [True, True, True]
+    assert alive[-1] == [False, False, True]          # the last slab (planes 20-23) reads planes 18-23 only
+    assert all(r() is None for r in refs)
+
+
+def test_cost_volume_as_chunks_concatenates_to_the_volume():
+    from cider_pipeline.model.cost_volume import build_cost_volume
+    from cider_pipeline.model.geometry import depth_hypotheses
+    g = torch.Generator().manual_seed(0)
+    ref, srcs = torch.rand(1, 32, 6, 8, generator=g), torch.rand(1, 2, 32, 6, 8, generator=g)
+    K = torch.tensor([[8.0, 0, 4], [0, 8.0, 3], [0, 0, 1]]).expand(1, 3, 3, 3)
+    R = torch.eye(3).expand(1, 3, 3, 3)
+    t = torch.tensor([[[0.0, 0, 0], [-0.1, 0, 0], [0.1, 0, 0]]])
+    depths = depth_hypotheses(torch.tensor([1.0]), torch.tensor([3.0]), 10, inverse=True)
+    for sim in ("agc", "variance"):
+        whole = build_cost_volume(ref, srcs, K[:, 0], R[:, 0], t[:, 0], K[:, 1:], R[:, 1:], t[:, 1:], depths,
+                                  similarity=sim, depth_chunk=3)
+        parts = build_cost_volume(ref, srcs, K[:, 0], R[:, 0], t[:, 0], K[:, 1:], R[:, 1:], t[:, 1:], depths,
+                                  similarity=sim, depth_chunk=3, as_chunks=True)
+        assert [p.shape[2] for p in parts] == [3, 3, 3, 1]
+        torch.testing.assert_close(torch.cat(parts, dim=2), whole, rtol=0, atol=0)

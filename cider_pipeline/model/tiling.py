@@ -45,13 +45,18 @@ MIN_TILE = 16
 DEFAULT_OVERLAP = 32
 
 
+def feature_bytes(h: int, w: int, num_views: int, one_view_at_a_time: bool = False) -> int:
+    """The N views' features (h, w feature map) plus the feature net's working memory, for all
+    views in one batch (:meth:`CIDER.forward`) or one view at a time (:func:`tiled_forward`)."""
+    net_views = 1 if one_view_at_a_time else num_views
+    return h * w * (num_views * FEATURE_CHANNELS * 4 + net_views * FEATURE_NET_BYTES)
+
+
 def estimate_bytes(config, h: int, w: int, num_depths: int, num_views: int, tiled: bool = False) -> int:
-    """Estimated peak working memory of a forward on an (h, w) feature map (or tile)."""
-    per_voxel = BYTES_PER_VOXEL[config.similarity]
-    vol = h * w * num_depths * per_voxel
-    if tiled:
-        return vol
-    return vol + h * w * num_views * (FEATURE_CHANNELS * 4 + FEATURE_NET_BYTES)
+    """Estimated peak working memory of a forward on an (h, w) feature map, or of one tile's
+    cost volume and regularisation (``tiled``: the features are counted by :func:`plan_tile`)."""
+    vol = h * w * num_depths * BYTES_PER_VOXEL[config.similarity]
+    return vol if tiled else vol + feature_bytes(h, w, num_views)
 
 
 def plan_tile(config, h: int, w: int, num_depths: int, num_views: int, budget: int,
@@ -62,8 +67,7 @@ def plan_tile(config, h: int, w: int, num_depths: int, num_views: int, budget: i
     """
     if estimate_bytes(config, h, w, num_depths, num_views) <= budget:
         return None
-    fixed = h * w * num_views * FEATURE_CHANNELS * 4 + FEATURE_NET_BYTES * (h * w)  # features + one view's net
-    avail = budget - fixed
+    avail = budget - feature_bytes(h, w, num_views, one_view_at_a_time=True)
     s = max(h, w)
     s = int(math.ceil(s / 8) * 8)
     while s >= MIN_TILE:

@@ -211,11 +211,14 @@ class CostRegularization(nn.Module):
 
         ``cost`` may be handed over in a one-element list, which is emptied: in inference the
         volume is then freed as the residual block reads it.  The list's element may itself be
-        a list of depth chunks (``build_cost_volume(as_chunks=True)``), freed one by one.  In eval mode without
-        gradients the full-resolution layers run in depth slabs of :attr:`depth_slab` planes
-        (:meth:`ResidualBlock3D.streamed`, :meth:`UNet3D.streamed`): the same values
-        (``tests/model/test_model_network.py``), about 2.5 x less working memory.
+        a list of depth chunks (``build_cost_volume(as_chunks=True)``), freed one by one.  In
+        eval mode without gradients the full-resolution layers run in depth slabs of
+        :attr:`depth_slab` planes (:meth:`ResidualBlock3D.streamed`, :meth:`UNet3D.streamed`):
+        the same values (``tests/model/test_model_network.py``), about 2.3 x less working
+        memory (docs/BENCHMARKS.md).
         """
+        if isinstance(cost, list) and len(cost) != 1:
+            raise ValueError("a cost volume handed over in a list must be [volume] or [[chunk, chunk, ...]]")
         holder = cost if isinstance(cost, list) else [cost]
         cost = None
         if self.heads[-1].weight.is_contiguous(memory_format=torch.channels_last_3d) \

@@ -43,7 +43,7 @@ import argparse
 import logging
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -107,11 +107,6 @@ class FusionResult:
 
 # --- helpers --------------------------------------------------------------------------------
 
-def _uv(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Pixel-centre coordinates (N, 2) of pixels (rows, cols)."""
-    return np.stack([cols + 0.5, rows + 0.5], axis=-1).astype(np.float64)
-
-
 def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float,
                mask: np.ndarray | None) -> np.ndarray:
     with np.errstate(invalid="ignore"):
@@ -123,36 +118,55 @@ def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float
     return valid
 
 
-def _world_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(N, 3) unit world-frame normals of a depth map's pixels (rows, cols), toward the camera."""
-    from .geometry import normals_from_depth
-
-    n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
-                               pixels=(rows, cols)).astype(np.float64)
-    return n_cam @ cam.R  # R^T n for every pixel
+def _projection(cam: Camera) -> np.ndarray:
+    """``[K R | K t]`` (3x4) of a pinhole camera (``K``'s last row ``0 0 1``): row 2 gives the
+    depth ``z``, rows 0 and 1 divided by it the pixel coordinates."""
+    return np.hstack([cam.K @ cam.R, (cam.K @ cam.t)[:, None]])
 
 
-@dataclass
-class _ViewData:
-    """What fusion reads of one view, flat over its H*W pixels and computed once: validity,
-    depth, and at valid pixels the back-projected world point and the world normal."""
-    valid: np.ndarray   # (H*W,) bool
-    depth: np.ndarray   # (H*W,) float64
-    X: np.ndarray       # (H*W, 3) float64 world points (0 where not valid)
-    normal: np.ndarray  # (H*W, 3) float64 world normals (0 where not valid)
-    color: np.ndarray | None  # (H*W, 3) uint8, or None (grey)
+def _backproject(cam: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
+    """World x, y, z of pixels ``(u, v)`` at depths ``d``: :meth:`Camera.backproject` written
+    component-wise (no (N, 3) matrix products, which go through multi-threaded BLAS)."""
+    Ki, R, t = np.linalg.inv(cam.K), cam.R, cam.t
+    c = [(Ki[i, 0] * u + Ki[i, 1] * v + Ki[i, 2]) * d - t[i] for i in range(3)]
+    return [c[0] * R[0, j] + c[1] * R[1, j] + c[2] * R[2, j] for j in range(3)]
 
 
-def _view_data(depth: np.ndarray, valid: np.ndarray, cam: Camera, color: np.ndarray | None) -> _ViewData:
-    rows, cols = np.nonzero(valid)
-    d = depth[rows, cols].astype(np.float64)
-    flat = rows * depth.shape[1] + cols
-    X = np.zeros((depth.size, 3))
-    X[flat] = cam.backproject(_uv(rows, cols), d)
-    normal = np.zeros((depth.size, 3))
-    normal[flat] = _world_normals(depth, cam, rows, cols)
-    return _ViewData(valid.ravel(), depth.astype(np.float64).ravel(), X, normal,
-                     None if color is None else np.asarray(color).reshape(-1, 3))
+class _Views:
+    """All views' per-pixel data, flat and concatenated (view ``i`` at ``offset[i]`` ... +
+    ``H_i W_i``), plus one sentinel pixel at the end that is never valid: validity, depth, and at
+    valid pixels the back-projected world point (x, y, z) and the world normal (0 elsewhere)."""
+
+    def __init__(self, depths: list[np.ndarray], valid: list[np.ndarray], cameras: Sequence[Camera]):
+        sizes = [d.size for d in depths]
+        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        total = int(self.offset[-1]) + 1  # + the sentinel
+        self.sentinel = total - 1
+        self.valid = np.zeros(total, bool)
+        self.X = np.zeros((3, total))
+        self.normal = np.zeros((3, total))
+        self.used = np.zeros(total, bool)
+
+        def fill(i):  # independent per view: in threads (numpy releases the GIL)
+            self._fill(i, depths[i], valid[i], cameras[i])
+
+        with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+            list(pool.map(fill, range(len(depths))))
+
+    def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
+        from .geometry import normals_from_depth
+
+        a, b = self.offset[i], self.offset[i + 1]
+        self.valid[a:b] = valid.ravel()
+        rows, cols = np.nonzero(valid)
+        flat = a + rows * depth.shape[1] + cols
+        X = _backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
+        n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                   pixels=(rows, cols)).astype(np.float64)
+        R = cam.R
+        for j in range(3):
+            self.X[j, flat] = X[j]
+            self.normal[j, flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
 
 
 def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
@@ -168,7 +182,8 @@ def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
                              f"is {cam.width}x{cam.height}; pass cameras at the depth resolution")
         for what, seq, shape in (("confidence", confs_, d.shape), ("colour image", colors, d.shape + (3,)),
                                  ("mask", masks, d.shape)):
-            if seq is not None and seq[i] is not None and np.asarray(seq[i]).shape != shape:
+            if seq is not None and seq[i] is not None and not isinstance(seq[i], Future) \
+                    and np.asarray(seq[i]).shape != shape:
                 raise ValueError(f"fuse_views: {what} {i} has shape {np.asarray(seq[i]).shape}, "
                                  f"expected {shape}")
         for s in sources[i]:
@@ -176,10 +191,30 @@ def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
                 raise ValueError(f"fuse_views: view {i} lists invalid source {s}")
 
 
+def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
+    """(3, total) float64 colours of all views' pixels, concatenated like :class:`_Views`
+    (grey 128 for views without colours); resolves colour futures, checking their shapes."""
+    table = np.full((3, total), 128.0)
+    if colors is None:
+        return table
+    a = 0
+    for i, d in enumerate(depths):
+        c = colors[i]
+        if isinstance(c, Future):
+            c = c.result()
+        if c is not None:
+            c = np.asarray(c)
+            if c.shape != d.shape + (3,):
+                raise ValueError(f"fuse_views: colour image {i} has shape {c.shape}, expected {d.shape + (3,)}")
+            table[:, a:a + d.size] = c.reshape(-1, 3).T
+        a += d.size
+    return table
+
+
 # --- the core -------------------------------------------------------------------------------
 
 def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
-               cameras: Sequence[Camera], colors: Sequence[np.ndarray] | None,
+               cameras: Sequence[Camera], colors: Sequence[np.ndarray | Future | None] | None,
                sources: Sequence[Sequence[int]], min_confidence: float = 0.8,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
@@ -188,9 +223,16 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 
     ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
     ``cameras[i]`` at the depth map's resolution, ``colors[i]`` (HxWx3 uint8 at the depth
-    resolution; None = grey), ``sources[i]``: positions in these lists of the views to check
-    view i against, ``masks[i]``: optional HxW bool, False pixels are neither reference nor
-    evidence.  ``progress(i)`` is called after reference view ``i``.
+    resolution, or a ``concurrent.futures.Future`` of one, waited for only when the colours are
+    summed at the end, so that decoding can overlap the fusion; None = grey), ``sources[i]``:
+    positions in these lists of the views to check view i against, ``masks[i]``: optional HxW
+    bool, False pixels are neither reference nor evidence.  ``progress(i)`` is called after
+    reference view ``i``.
+
+    Each reference view is checked against all its sources in one batched pass (arrays of
+    sources x candidates); every point's sums (position, normal, colour) are taken at the end,
+    over the reference pixel first and then the consistent source pixels in the order of the
+    sources, as the plain per-pair loop does (``tests/fuse_reference.py``).
 
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view
     (``per_view``): ``candidates`` (confident pixels), ``already_fused`` (skipped by dedup),
@@ -203,76 +245,66 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     depths = [np.asarray(d, dtype=np.float32) for d in depths]
     valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
                         min_confidence, None if masks is None else masks[i]) for i in range(n)]
-    # per view, independent of the others: in threads (numpy releases the GIL)
-    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
-        views = list(pool.map(lambda i: _view_data(depths[i], valid[i], cameras[i],
-                                                    None if colors is None else colors[i]), range(n)))
-    used = [np.zeros(d.size, bool) for d in depths]
+    V = _Views(depths, valid, cameras)
+    proj = [_projection(c) for c in cameras]
 
-    def colors_of(v: _ViewData, flat: np.ndarray) -> np.ndarray:
-        if v.color is None:
-            return np.full((len(flat), 3), 128.0)
-        return v.color[flat].astype(np.float64)
-
-    out_pts, out_col, out_nrm, out_cnt, out_ref, per_view = [], [], [], [], [], []
+    # contributions of the kept points: global pixel and point id, per reference the reference
+    # pixels first, then the consistent source pixels in source order
+    contrib_pix, contrib_pt, out_cnt, out_ref, per_view = [], [], [], [], []
+    num_points = 0
     for r in range(n):
-        cam_r, view_r = cameras[r], views[r]
-        cand = view_r.valid & ~used[r]
-        flat_r = np.nonzero(cand)[0]
-        rows, cols = np.divmod(flat_r, depths[r].shape[1])
-        d_ref = view_r.depth[flat_r]
-        uv_ref = _uv(rows, cols)
-        X_ref = view_r.X[flat_r]
-        count = np.ones(len(flat_r), np.int32)
-        hits = []  # (source, candidate positions, source pixels, their points) of consistent pairs
-        for s in sources[r]:
-            s = int(s)
-            cam_s, view_s = cameras[s], views[s]
-            Hs, Ws = depths[s].shape
-            uv_s, z_s = cam_s.project(X_ref)
-            with np.errstate(invalid="ignore"):
-                inside = ((z_s > 0) & (uv_s[:, 0] >= 0) & (uv_s[:, 0] < Ws)
-                          & (uv_s[:, 1] >= 0) & (uv_s[:, 1] < Hs))
-            idx = np.nonzero(inside)[0]
-            flat_s = np.floor(uv_s[idx, 1]).astype(np.int64) * Ws + np.floor(uv_s[idx, 0]).astype(np.int64)
-            ok = view_s.valid[flat_s]
-            idx, flat_s = idx[ok], flat_s[ok]
-            X_s = view_s.X[flat_s]
-            uv_back, z_back = cam_r.project(X_s)
-            err = np.linalg.norm(uv_back - uv_ref[idx], axis=1)
-            d_idx = d_ref[idx]
-            rel = np.abs(z_back - d_idx) / d_idx
-            good = (err < max_reproj_error) & (rel < max_rel_depth_diff)
-            idx = idx[good]
-            count[idx] += 1
-            hits.append((s, idx, flat_s[good], X_s[good]))
+        H, W = depths[r].shape
+        a = V.offset[r]
+        valid_r = V.valid[a:a + H * W]
+        used_r = V.used[a:a + H * W]
+        flat_r = np.flatnonzero(valid_r & ~used_r)
+        already = int(np.count_nonzero(valid_r & used_r))
+        g_r = a + flat_r
+        N = len(flat_r)
+        src = [int(s) for s in sources[r]]
+        count = np.ones(N, np.int64)
+        if src and N:
+            x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
+            Ps = np.stack([proj[s] for s in src])[:, :, :, None]  # (m, 3, 4, 1)
+            Ws = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
+            Hs = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
+            offs = V.offset[src].astype(np.float64)[:, None]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zs = Ps[:, 2, 0] * x + Ps[:, 2, 1] * y + Ps[:, 2, 2] * z + Ps[:, 2, 3]   # (m, N)
+                us = np.floor((Ps[:, 0, 0] * x + Ps[:, 0, 1] * y + Ps[:, 0, 2] * z + Ps[:, 0, 3]) / zs)
+                vs = np.floor((Ps[:, 1, 0] * x + Ps[:, 1, 1] * y + Ps[:, 1, 2] * z + Ps[:, 1, 3]) / zs)
+                inside = (zs > 0) & (us >= 0) & (us < Ws) & (vs >= 0) & (vs < Hs)
+            g_s = np.where(inside, vs * Ws + us + offs, V.sentinel).astype(np.int64).ravel()
+            pair = np.flatnonzero(V.valid[g_s])  # (source, candidate) pairs, by source then candidate
+            g_s = g_s[pair]
+            cand = pair % N
+            # the source pixels' points, back into the reference
+            Pr = proj[r]
+            xs, ys, zs_ = V.X[0, g_s], V.X[1, g_s], V.X[2, g_s]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs_ + Pr[2, 3]
+                du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs_ + Pr[0, 3]) / zb - (flat_r[cand] % W + 0.5)
+                dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs_ + Pr[1, 3]) / zb - (flat_r[cand] // W + 0.5)
+                d_c = depths[r].ravel()[flat_r[cand]].astype(np.float64)
+                good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d_c) / d_c < max_rel_depth_diff)
+            cand, g_s = cand[good], g_s[good]
+            count += np.bincount(cand, minlength=N)
+        else:
+            cand = g_s = np.zeros(0, np.int64)
         keep = count >= min_views
-        k = count[keep]
-        # sums over the kept points only, the reference first, then the sources in order
-        flat_k = flat_r[keep]
-        sum_X = X_ref[keep]
-        sum_col = colors_of(view_r, flat_k)
-        sum_nrm = view_r.normal[flat_k]
+        nk = int(np.count_nonzero(keep))
         rank = np.cumsum(keep) - 1  # candidate position -> kept position
-        for s, idx, flat_s, X_s in hits:
-            kept = keep[idx]
-            pos, flat_s = rank[idx[kept]], flat_s[kept]
-            sum_X[pos] += X_s[kept]
-            sum_col[pos] += colors_of(views[s], flat_s)
-            sum_nrm[pos] += views[s].normal[flat_s]
-            if dedup:
-                used[s][flat_s] = True
+        kept = keep[cand]
+        g_src = g_s[kept]
+        contrib_pix += [g_r[keep], g_src]
+        contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
         if dedup:
-            used[r][flat_k] = True
-        out_pts.append((sum_X / k[:, None]).astype(np.float32))
-        out_col.append(np.clip(np.round(sum_col / k[:, None]), 0, 255).astype(np.uint8))
-        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
-        out_nrm.append((sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32))
-        out_cnt.append(k)
-        out_ref.append(np.full(len(k), r, np.int32))
-        per_view.append({"candidates": int(view_r.valid.sum()),
-                         "already_fused": int((view_r.valid & ~cand).sum()),
-                         "fused": int(keep.sum())})
+            V.used[g_src] = True
+            V.used[g_r[keep]] = True
+        num_points += nk
+        out_cnt.append(count[keep].astype(np.int32))
+        out_ref.append(np.full(nk, r, np.int32))
+        per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
         if progress is not None:
             progress(r)
 
@@ -286,8 +318,18 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     if n == 0:
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views, stats)
-    return FusionResult(np.concatenate(out_pts), np.concatenate(out_col), np.concatenate(out_nrm),
-                        num_views.astype(np.int32), stats, np.concatenate(out_ref))
+    pix, pt = np.concatenate(contrib_pix), np.concatenate(contrib_pt)
+    k = num_views.astype(np.float64)[:, None]
+
+    def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+        return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
+
+    points = (sums(V.X) / k).astype(np.float32)
+    sum_nrm = sums(V.normal)
+    norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+    normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    col = np.clip(np.round(sums(_color_table(colors, depths, V.sentinel + 1)) / k), 0, 255).astype(np.uint8)
+    return FusionResult(points, col, normals, num_views.astype(np.int32), stats, np.concatenate(out_ref))
 
 
 # --- the stage ------------------------------------------------------------------------------

@@ -126,6 +126,75 @@ def test_dedup_reduces_duplicates_and_is_deterministic():
     assert all(v["already_fused"] == 0 for v in c.stats["per_view"])
 
 
+def assert_same_fusion(a, b, atol=1e-6):
+    """Two fusion results equal: the same points in the same order (positions within ``atol``, the
+    last bits of the projections may differ), views, colours, and stats."""
+    assert a.stats == b.stats
+    assert np.array_equal(a.ref_views, b.ref_views) and np.array_equal(a.num_views, b.num_views)
+    assert np.allclose(a.points, b.points, rtol=0, atol=atol)
+    assert np.allclose(a.normals, b.normals, rtol=0, atol=atol)
+    assert np.array_equal(a.colors, b.colors)
+
+
+@pytest.mark.parametrize("dedup", [True, False])
+def test_batched_fusion_equals_the_plain_loop(dedup):
+    """fuse_views checks all sources of a reference at once and sums at the end; the plain
+    per-(reference, source) loop (tests/fuse_reference.py, the fuser before that rewrite) gives
+    the same cloud: with colours, masks, a noisy view, an unconfident region, uneven source lists."""
+    from fuse_reference import fuse_views_plain
+
+    cams, depths, confs, sources = sphere_scene(n=8)
+    rng = np.random.default_rng(3)
+    depths[3] = depths[3] * (1 + 0.01 * rng.standard_normal(depths[3].shape)).astype(np.float32)
+    confs[5] = np.where(rng.random(confs[5].shape) < 0.3, 0.5, confs[5]).astype(np.float32)
+    colors = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in cams]
+    colors[2] = None
+    masks = [None] * len(cams)
+    masks[1] = np.ones((48, 64), bool)
+    masks[1][:, :20] = False
+    sources = [s[: 3 + i % 5] for i, s in enumerate(sources)]
+    sources[6] = []
+    for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}):
+        a = fuse_views_plain(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
+        b = fuse_views(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
+        assert a.stats["num_points"] > 1000
+        assert_same_fusion(a, b)
+    # colours may be futures, resolved at the end
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(lambda c=c: c) for c in colors]
+        assert_same_fusion(b, fuse_views(depths, confs, cams, futures, sources, masks=masks, dedup=dedup, **kw))
+
+
+def test_batched_fusion_equals_the_plain_loop_views_of_different_sizes():
+    """Sources of other sizes than the reference (and than each other): the flat indices into
+    the concatenated views stay in each view's own grid."""
+    from fuse_reference import fuse_views_plain
+
+    cams = ring_cameras(6)
+    cams = [c if i % 2 == 0 else c.scaled(0.75) for i, c in enumerate(cams)]
+    cams[3] = cams[3].cropped(4.0, 2.0, cams[3].width - 10, cams[3].height - 6)
+    depths = [sphere_hits(c)[0] for c in cams]
+    confs = [(d > 0).astype(np.float32) for d in depths]
+    sources = [[j for j in range(6) if j != i] for i in range(6)]
+    colors = [np.full((c.height, c.width, 3), 40 * i, np.uint8) for i, c in enumerate(cams)]
+    a = fuse_views_plain(depths, confs, cams, colors, sources, min_views=2)
+    b = fuse_views(depths, confs, cams, colors, sources, min_views=2)
+    assert a.stats["num_points"] > 1000
+    assert_same_fusion(a, b)
+
+
+def test_fusion_colour_future_of_the_wrong_shape():
+    from concurrent.futures import Future
+
+    cams = plane_cameras([0.0, 0.2])
+    depths = [plane_depth(c) for c in cams]
+    f = Future()
+    f.set_result(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="colour image 1"):
+        fuse_views(depths, None, cams, [np.zeros((30, 40, 3), np.uint8), f], [[1], [0]], min_views=2)
+
+
 # --- each criterion alone ---------------------------------------------------------------------
 
 def test_relative_depth_check():

@@ -63,6 +63,7 @@ logger = logging.getLogger(__name__)
 
 EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
 _THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
+_BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
 
 confs = {
     # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
@@ -169,6 +170,47 @@ class _Views:
             self.normal[j, flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
 
 
+class _SourceGeometry:
+    """The sources of one reference, stacked for broadcasting over (source, candidate): their
+    projections (rows of ``[K R | K t]``), sizes and offsets in :class:`_Views`."""
+
+    def __init__(self, V: _Views, proj: list[np.ndarray], depths: list[np.ndarray], src: list[int]):
+        P = np.stack([proj[s] for s in src])  # (m, 3, 4)
+        self.P = [[P[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
+        self.W = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
+        self.H = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
+        self.offset = V.offset[src].astype(np.float64)[:, None]
+
+
+def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
+                      depth_r: np.ndarray, max_reproj_error: float, max_rel_depth_diff: float):
+    """The consistent (candidate, source pixel) pairs of reference candidates ``flat_r`` (flat
+    pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
+    positions in ``flat_r`` and global source pixels, ordered by source, then candidate."""
+    g_r = a + flat_r
+    x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
+    P = geo.P
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = P[2][0] * x + P[2][1] * y + P[2][2] * z + P[2][3]  # (m, n): depth in each source
+        us = np.floor((P[0][0] * x + P[0][1] * y + P[0][2] * z + P[0][3]) / zs)
+        vs = np.floor((P[1][0] * x + P[1][1] * y + P[1][2] * z + P[1][3]) / zs)
+        inside = (zs > 0) & (us >= 0) & (us < geo.W) & (vs >= 0) & (vs < geo.H)
+    g_s = np.where(inside, vs * geo.W + us + geo.offset, V.sentinel).astype(np.int64).ravel()
+    pair = np.flatnonzero(V.valid[g_s])  # pairs whose source pixel is valid, by source then candidate
+    g_s = g_s[pair]
+    cand = pair % len(flat_r)
+    # the source pixels' points, back into the reference
+    xs, ys, zs = V.X[0, g_s], V.X[1, g_s], V.X[2, g_s]
+    f = flat_r[cand]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs + Pr[2, 3]
+        du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs + Pr[0, 3]) / zb - (f % W + 0.5)
+        dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) / zb - (f // W + 0.5)
+        d = depth_r[f].astype(np.float64)
+        good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d) / d < max_rel_depth_diff)
+    return cand[good], g_s[good]
+
+
 def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
     n = len(depths)
     for what, seq in (("confs", confs_), ("cameras", cameras), ("colors", colors),
@@ -264,30 +306,15 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
         src = [int(s) for s in sources[r]]
         count = np.ones(N, np.int64)
         if src and N:
-            x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
-            Ps = np.stack([proj[s] for s in src])[:, :, :, None]  # (m, 3, 4, 1)
-            Ws = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
-            Hs = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
-            offs = V.offset[src].astype(np.float64)[:, None]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                zs = Ps[:, 2, 0] * x + Ps[:, 2, 1] * y + Ps[:, 2, 2] * z + Ps[:, 2, 3]   # (m, N)
-                us = np.floor((Ps[:, 0, 0] * x + Ps[:, 0, 1] * y + Ps[:, 0, 2] * z + Ps[:, 0, 3]) / zs)
-                vs = np.floor((Ps[:, 1, 0] * x + Ps[:, 1, 1] * y + Ps[:, 1, 2] * z + Ps[:, 1, 3]) / zs)
-                inside = (zs > 0) & (us >= 0) & (us < Ws) & (vs >= 0) & (vs < Hs)
-            g_s = np.where(inside, vs * Ws + us + offs, V.sentinel).astype(np.int64).ravel()
-            pair = np.flatnonzero(V.valid[g_s])  # (source, candidate) pairs, by source then candidate
-            g_s = g_s[pair]
-            cand = pair % N
-            # the source pixels' points, back into the reference
-            Pr = proj[r]
-            xs, ys, zs_ = V.X[0, g_s], V.X[1, g_s], V.X[2, g_s]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs_ + Pr[2, 3]
-                du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs_ + Pr[0, 3]) / zb - (flat_r[cand] % W + 0.5)
-                dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs_ + Pr[1, 3]) / zb - (flat_r[cand] // W + 0.5)
-                d_c = depths[r].ravel()[flat_r[cand]].astype(np.float64)
-                good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d_c) / d_c < max_rel_depth_diff)
-            cand, g_s = cand[good], g_s[good]
+            geo = _SourceGeometry(V, proj, depths, src)
+            depth_r = depths[r].ravel()
+            # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
+            # every candidate's pairs lie in one block, by source: the order of the sums holds
+            step = max(256, _BLOCK // len(src))
+            found = [_consistent_pairs(V, geo, proj[r], flat_r[i:i + step], a, W, depth_r,
+                                       max_reproj_error, max_rel_depth_diff) for i in range(0, N, step)]
+            cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
+            g_s = np.concatenate([g for _, g in found])
             count += np.bincount(cand, minlength=N)
         else:
             cand = g_s = np.zeros(0, np.int64)
@@ -523,23 +550,29 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         E, K, rng = mvsnet.read_cam(p["cam"])
         cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
         mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
-        return depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam), mask
+        return depth, conf_map, cam, mask
 
-    # per view and independent: in threads (decoding and numpy release the GIL)
+    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
+    # per view and independent: in threads (decoding and numpy release the GIL).  The colours
+    # are needed only when the fused points are summed, at the end: their decoding (the
+    # longest part of loading) goes on in the pool while the views are fused
     with ThreadPoolExecutor(max_workers=_THREADS) as pool:
         loaded = list(tqdm(pool.map(load, present), total=len(present), desc="fuse: load", unit="view",
                            disable=not progress))
-    depths, confs_, cameras, colors, view_masks = (list(x) for x in zip(*loaded))
-    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
-
-    with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
-        result = fuse_views(depths, confs_, cameras, colors, sources,
-                            min_confidence=settings["min_confidence"],
-                            max_rel_depth_diff=settings["max_rel_depth_diff"],
-                            max_reproj_error=settings["max_reproj_error"],
-                            min_views=settings["min_views"], dedup=settings["dedup"],
-                            masks=view_masks if mask_files else None,
-                            progress=lambda i: bar.update(1))
+        depths, confs_, cameras, view_masks = (list(x) for x in zip(*loaded))
+        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam) for v, cam in zip(present, cameras)]
+        try:
+            with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
+                result = fuse_views(depths, confs_, cameras, colors, sources,
+                                    min_confidence=settings["min_confidence"],
+                                    max_rel_depth_diff=settings["max_rel_depth_diff"],
+                                    max_reproj_error=settings["max_reproj_error"],
+                                    min_views=settings["min_views"], dedup=settings["dedup"],
+                                    masks=view_masks if mask_files else None,
+                                    progress=lambda i: bar.update(1))
+        finally:
+            for f in colors:
+                f.cancel()
     if result.stats["num_points"] == 0:
         logger.warning("fusion kept no points; the PLY is empty (try a lower min_confidence or min_views)")
     write_ply(output, result.points, result.colors, result.normals)

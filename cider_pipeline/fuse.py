@@ -43,7 +43,7 @@ import argparse
 import logging
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -63,6 +63,7 @@ logger = logging.getLogger(__name__)
 
 EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
 _THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
+_BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
 
 confs = {
     # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
@@ -107,11 +108,6 @@ class FusionResult:
 
 # --- helpers --------------------------------------------------------------------------------
 
-def _uv(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Pixel-centre coordinates (N, 2) of pixels (rows, cols)."""
-    return np.stack([cols + 0.5, rows + 0.5], axis=-1).astype(np.float64)
-
-
 def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float,
                mask: np.ndarray | None) -> np.ndarray:
     with np.errstate(invalid="ignore"):
@@ -123,36 +119,96 @@ def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float
     return valid
 
 
-def _world_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(N, 3) unit world-frame normals of a depth map's pixels (rows, cols), toward the camera."""
-    from .geometry import normals_from_depth
-
-    n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
-                               pixels=(rows, cols)).astype(np.float64)
-    return n_cam @ cam.R  # R^T n for every pixel
+def _projection(cam: Camera) -> np.ndarray:
+    """``[K R | K t]`` (3x4) of a pinhole camera (``K``'s last row ``0 0 1``): row 2 gives the
+    depth ``z``, rows 0 and 1 divided by it the pixel coordinates."""
+    return np.hstack([cam.K @ cam.R, (cam.K @ cam.t)[:, None]])
 
 
-@dataclass
-class _ViewData:
-    """What fusion reads of one view, flat over its H*W pixels and computed once: validity,
-    depth, and at valid pixels the back-projected world point and the world normal."""
-    valid: np.ndarray   # (H*W,) bool
-    depth: np.ndarray   # (H*W,) float64
-    X: np.ndarray       # (H*W, 3) float64 world points (0 where not valid)
-    normal: np.ndarray  # (H*W, 3) float64 world normals (0 where not valid)
-    color: np.ndarray | None  # (H*W, 3) uint8, or None (grey)
+def _backproject(cam: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
+    """World x, y, z of pixels ``(u, v)`` at depths ``d``: :meth:`Camera.backproject` written
+    component-wise (no (N, 3) matrix products, which go through multi-threaded BLAS)."""
+    Ki, R, t = np.linalg.inv(cam.K), cam.R, cam.t
+    c = [(Ki[i, 0] * u + Ki[i, 1] * v + Ki[i, 2]) * d - t[i] for i in range(3)]
+    return [c[0] * R[0, j] + c[1] * R[1, j] + c[2] * R[2, j] for j in range(3)]
 
 
-def _view_data(depth: np.ndarray, valid: np.ndarray, cam: Camera, color: np.ndarray | None) -> _ViewData:
-    rows, cols = np.nonzero(valid)
-    d = depth[rows, cols].astype(np.float64)
-    flat = rows * depth.shape[1] + cols
-    X = np.zeros((depth.size, 3))
-    X[flat] = cam.backproject(_uv(rows, cols), d)
-    normal = np.zeros((depth.size, 3))
-    normal[flat] = _world_normals(depth, cam, rows, cols)
-    return _ViewData(valid.ravel(), depth.astype(np.float64).ravel(), X, normal,
-                     None if color is None else np.asarray(color).reshape(-1, 3))
+class _Views:
+    """All views' per-pixel data, flat and concatenated (view ``i`` at ``offset[i]`` ... +
+    ``H_i W_i``), plus one sentinel pixel at the end that is never valid: validity, depth, and at
+    valid pixels the back-projected world point (x, y, z) and the world normal (0 elsewhere)."""
+
+    def __init__(self, depths: list[np.ndarray], valid: list[np.ndarray], cameras: Sequence[Camera]):
+        sizes = [d.size for d in depths]
+        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        total = int(self.offset[-1]) + 1  # + the sentinel
+        self.sentinel = total - 1
+        self.valid = np.zeros(total, bool)
+        self.X = np.zeros((3, total))
+        self.normal = np.zeros((3, total))
+        self.used = np.zeros(total, bool)
+
+        def fill(i):  # independent per view: in threads (numpy releases the GIL)
+            self._fill(i, depths[i], valid[i], cameras[i])
+
+        with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+            list(pool.map(fill, range(len(depths))))
+
+    def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
+        from .geometry import normals_from_depth
+
+        a, b = self.offset[i], self.offset[i + 1]
+        self.valid[a:b] = valid.ravel()
+        rows, cols = np.nonzero(valid)
+        flat = a + rows * depth.shape[1] + cols
+        X = _backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
+        n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                   pixels=(rows, cols)).astype(np.float64)
+        R = cam.R
+        for j in range(3):
+            self.X[j, flat] = X[j]
+            self.normal[j, flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
+
+
+class _SourceGeometry:
+    """The sources of one reference, stacked for broadcasting over (source, candidate): their
+    projections (rows of ``[K R | K t]``), sizes and offsets in :class:`_Views`."""
+
+    def __init__(self, V: _Views, proj: list[np.ndarray], depths: list[np.ndarray], src: list[int]):
+        P = np.stack([proj[s] for s in src])  # (m, 3, 4)
+        self.P = [[P[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
+        self.W = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
+        self.H = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
+        self.offset = V.offset[src].astype(np.float64)[:, None]
+
+
+def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
+                      depth_r: np.ndarray, max_reproj_error: float, max_rel_depth_diff: float):
+    """The consistent (candidate, source pixel) pairs of reference candidates ``flat_r`` (flat
+    pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
+    positions in ``flat_r`` and global source pixels, ordered by source, then candidate."""
+    g_r = a + flat_r
+    x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
+    P = geo.P
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = P[2][0] * x + P[2][1] * y + P[2][2] * z + P[2][3]  # (m, n): depth in each source
+        us = np.floor((P[0][0] * x + P[0][1] * y + P[0][2] * z + P[0][3]) / zs)
+        vs = np.floor((P[1][0] * x + P[1][1] * y + P[1][2] * z + P[1][3]) / zs)
+        inside = (zs > 0) & (us >= 0) & (us < geo.W) & (vs >= 0) & (vs < geo.H)
+    g_s = np.where(inside, vs * geo.W + us + geo.offset, V.sentinel).astype(np.int64).ravel()
+    pair = np.flatnonzero(V.valid[g_s])  # pairs whose source pixel is valid, by source then candidate
+    g_s = g_s[pair]
+    cand = pair % len(flat_r)
+    # the source pixels' points, back into the reference
+    xs, ys, zs = V.X[0, g_s], V.X[1, g_s], V.X[2, g_s]
+    f = flat_r[cand]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs + Pr[2, 3]
+        du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs + Pr[0, 3]) / zb - (f % W + 0.5)
+        dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) / zb - (f // W + 0.5)
+        d = depth_r[f].astype(np.float64)
+        good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d) / d < max_rel_depth_diff)
+    return cand[good], g_s[good]
 
 
 def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
@@ -168,7 +224,8 @@ def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
                              f"is {cam.width}x{cam.height}; pass cameras at the depth resolution")
         for what, seq, shape in (("confidence", confs_, d.shape), ("colour image", colors, d.shape + (3,)),
                                  ("mask", masks, d.shape)):
-            if seq is not None and seq[i] is not None and np.asarray(seq[i]).shape != shape:
+            if seq is not None and seq[i] is not None and not isinstance(seq[i], Future) \
+                    and np.asarray(seq[i]).shape != shape:
                 raise ValueError(f"fuse_views: {what} {i} has shape {np.asarray(seq[i]).shape}, "
                                  f"expected {shape}")
         for s in sources[i]:
@@ -176,10 +233,30 @@ def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
                 raise ValueError(f"fuse_views: view {i} lists invalid source {s}")
 
 
+def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
+    """(3, total) float64 colours of all views' pixels, concatenated like :class:`_Views`
+    (grey 128 for views without colours); resolves colour futures, checking their shapes."""
+    table = np.full((3, total), 128.0)
+    if colors is None:
+        return table
+    a = 0
+    for i, d in enumerate(depths):
+        c = colors[i]
+        if isinstance(c, Future):
+            c = c.result()
+        if c is not None:
+            c = np.asarray(c)
+            if c.shape != d.shape + (3,):
+                raise ValueError(f"fuse_views: colour image {i} has shape {c.shape}, expected {d.shape + (3,)}")
+            table[:, a:a + d.size] = c.reshape(-1, 3).T
+        a += d.size
+    return table
+
+
 # --- the core -------------------------------------------------------------------------------
 
 def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
-               cameras: Sequence[Camera], colors: Sequence[np.ndarray] | None,
+               cameras: Sequence[Camera], colors: Sequence[np.ndarray | Future | None] | None,
                sources: Sequence[Sequence[int]], min_confidence: float = 0.8,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
@@ -188,9 +265,16 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 
     ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
     ``cameras[i]`` at the depth map's resolution, ``colors[i]`` (HxWx3 uint8 at the depth
-    resolution; None = grey), ``sources[i]``: positions in these lists of the views to check
-    view i against, ``masks[i]``: optional HxW bool, False pixels are neither reference nor
-    evidence.  ``progress(i)`` is called after reference view ``i``.
+    resolution, or a ``concurrent.futures.Future`` of one, waited for only when the colours are
+    summed at the end, so that decoding can overlap the fusion; None = grey), ``sources[i]``:
+    positions in these lists of the views to check view i against, ``masks[i]``: optional HxW
+    bool, False pixels are neither reference nor evidence.  ``progress(i)`` is called after
+    reference view ``i``.
+
+    Each reference view is checked against all its sources in one batched pass (arrays of
+    sources x candidates); every point's sums (position, normal, colour) are taken at the end,
+    over the reference pixel first and then the consistent source pixels in the order of the
+    sources, as the plain per-pair loop does (``tests/fuse_reference.py``).
 
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view
     (``per_view``): ``candidates`` (confident pixels), ``already_fused`` (skipped by dedup),
@@ -203,76 +287,51 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     depths = [np.asarray(d, dtype=np.float32) for d in depths]
     valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
                         min_confidence, None if masks is None else masks[i]) for i in range(n)]
-    # per view, independent of the others: in threads (numpy releases the GIL)
-    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
-        views = list(pool.map(lambda i: _view_data(depths[i], valid[i], cameras[i],
-                                                    None if colors is None else colors[i]), range(n)))
-    used = [np.zeros(d.size, bool) for d in depths]
+    V = _Views(depths, valid, cameras)
+    proj = [_projection(c) for c in cameras]
 
-    def colors_of(v: _ViewData, flat: np.ndarray) -> np.ndarray:
-        if v.color is None:
-            return np.full((len(flat), 3), 128.0)
-        return v.color[flat].astype(np.float64)
-
-    out_pts, out_col, out_nrm, out_cnt, out_ref, per_view = [], [], [], [], [], []
+    # contributions of the kept points: global pixel and point id, per reference the reference
+    # pixels first, then the consistent source pixels in source order
+    contrib_pix, contrib_pt, out_cnt, out_ref, per_view = [], [], [], [], []
+    num_points = 0
     for r in range(n):
-        cam_r, view_r = cameras[r], views[r]
-        cand = view_r.valid & ~used[r]
-        flat_r = np.nonzero(cand)[0]
-        rows, cols = np.divmod(flat_r, depths[r].shape[1])
-        d_ref = view_r.depth[flat_r]
-        uv_ref = _uv(rows, cols)
-        X_ref = view_r.X[flat_r]
-        count = np.ones(len(flat_r), np.int32)
-        hits = []  # (source, candidate positions, source pixels, their points) of consistent pairs
-        for s in sources[r]:
-            s = int(s)
-            cam_s, view_s = cameras[s], views[s]
-            Hs, Ws = depths[s].shape
-            uv_s, z_s = cam_s.project(X_ref)
-            with np.errstate(invalid="ignore"):
-                inside = ((z_s > 0) & (uv_s[:, 0] >= 0) & (uv_s[:, 0] < Ws)
-                          & (uv_s[:, 1] >= 0) & (uv_s[:, 1] < Hs))
-            idx = np.nonzero(inside)[0]
-            flat_s = np.floor(uv_s[idx, 1]).astype(np.int64) * Ws + np.floor(uv_s[idx, 0]).astype(np.int64)
-            ok = view_s.valid[flat_s]
-            idx, flat_s = idx[ok], flat_s[ok]
-            X_s = view_s.X[flat_s]
-            uv_back, z_back = cam_r.project(X_s)
-            err = np.linalg.norm(uv_back - uv_ref[idx], axis=1)
-            d_idx = d_ref[idx]
-            rel = np.abs(z_back - d_idx) / d_idx
-            good = (err < max_reproj_error) & (rel < max_rel_depth_diff)
-            idx = idx[good]
-            count[idx] += 1
-            hits.append((s, idx, flat_s[good], X_s[good]))
+        H, W = depths[r].shape
+        a = V.offset[r]
+        valid_r = V.valid[a:a + H * W]
+        used_r = V.used[a:a + H * W]
+        flat_r = np.flatnonzero(valid_r & ~used_r)
+        already = int(np.count_nonzero(valid_r & used_r))
+        g_r = a + flat_r
+        N = len(flat_r)
+        src = [int(s) for s in sources[r]]
+        count = np.ones(N, np.int64)
+        if src and N:
+            geo = _SourceGeometry(V, proj, depths, src)
+            depth_r = depths[r].ravel()
+            # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
+            # every candidate's pairs lie in one block, by source: the order of the sums holds
+            step = max(256, _BLOCK // len(src))
+            found = [_consistent_pairs(V, geo, proj[r], flat_r[i:i + step], a, W, depth_r,
+                                       max_reproj_error, max_rel_depth_diff) for i in range(0, N, step)]
+            cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
+            g_s = np.concatenate([g for _, g in found])
+            count += np.bincount(cand, minlength=N)
+        else:
+            cand = g_s = np.zeros(0, np.int64)
         keep = count >= min_views
-        k = count[keep]
-        # sums over the kept points only, the reference first, then the sources in order
-        flat_k = flat_r[keep]
-        sum_X = X_ref[keep]
-        sum_col = colors_of(view_r, flat_k)
-        sum_nrm = view_r.normal[flat_k]
+        nk = int(np.count_nonzero(keep))
         rank = np.cumsum(keep) - 1  # candidate position -> kept position
-        for s, idx, flat_s, X_s in hits:
-            kept = keep[idx]
-            pos, flat_s = rank[idx[kept]], flat_s[kept]
-            sum_X[pos] += X_s[kept]
-            sum_col[pos] += colors_of(views[s], flat_s)
-            sum_nrm[pos] += views[s].normal[flat_s]
-            if dedup:
-                used[s][flat_s] = True
+        kept = keep[cand]
+        g_src = g_s[kept]
+        contrib_pix += [g_r[keep], g_src]
+        contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
         if dedup:
-            used[r][flat_k] = True
-        out_pts.append((sum_X / k[:, None]).astype(np.float32))
-        out_col.append(np.clip(np.round(sum_col / k[:, None]), 0, 255).astype(np.uint8))
-        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
-        out_nrm.append((sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32))
-        out_cnt.append(k)
-        out_ref.append(np.full(len(k), r, np.int32))
-        per_view.append({"candidates": int(view_r.valid.sum()),
-                         "already_fused": int((view_r.valid & ~cand).sum()),
-                         "fused": int(keep.sum())})
+            V.used[g_src] = True
+            V.used[g_r[keep]] = True
+        num_points += nk
+        out_cnt.append(count[keep].astype(np.int32))
+        out_ref.append(np.full(nk, r, np.int32))
+        per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
         if progress is not None:
             progress(r)
 
@@ -286,8 +345,18 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     if n == 0:
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views, stats)
-    return FusionResult(np.concatenate(out_pts), np.concatenate(out_col), np.concatenate(out_nrm),
-                        num_views.astype(np.int32), stats, np.concatenate(out_ref))
+    pix, pt = np.concatenate(contrib_pix), np.concatenate(contrib_pt)
+    k = num_views.astype(np.float64)[:, None]
+
+    def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+        return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
+
+    points = (sums(V.X) / k).astype(np.float32)
+    sum_nrm = sums(V.normal)
+    norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+    normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    col = np.clip(np.round(sums(_color_table(colors, depths, V.sentinel + 1)) / k), 0, 255).astype(np.uint8)
+    return FusionResult(points, col, normals, num_views.astype(np.int32), stats, np.concatenate(out_ref))
 
 
 # --- the stage ------------------------------------------------------------------------------
@@ -481,23 +550,29 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         E, K, rng = mvsnet.read_cam(p["cam"])
         cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
         mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
-        return depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam), mask
+        return depth, conf_map, cam, mask
 
-    # per view and independent: in threads (decoding and numpy release the GIL)
+    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
+    # per view and independent: in threads (decoding and numpy release the GIL).  The colours
+    # are needed only when the fused points are summed, at the end: their decoding (the
+    # longest part of loading) goes on in the pool while the views are fused
     with ThreadPoolExecutor(max_workers=_THREADS) as pool:
         loaded = list(tqdm(pool.map(load, present), total=len(present), desc="fuse: load", unit="view",
                            disable=not progress))
-    depths, confs_, cameras, colors, view_masks = (list(x) for x in zip(*loaded))
-    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
-
-    with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
-        result = fuse_views(depths, confs_, cameras, colors, sources,
-                            min_confidence=settings["min_confidence"],
-                            max_rel_depth_diff=settings["max_rel_depth_diff"],
-                            max_reproj_error=settings["max_reproj_error"],
-                            min_views=settings["min_views"], dedup=settings["dedup"],
-                            masks=view_masks if mask_files else None,
-                            progress=lambda i: bar.update(1))
+        depths, confs_, cameras, view_masks = (list(x) for x in zip(*loaded))
+        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam) for v, cam in zip(present, cameras)]
+        try:
+            with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
+                result = fuse_views(depths, confs_, cameras, colors, sources,
+                                    min_confidence=settings["min_confidence"],
+                                    max_rel_depth_diff=settings["max_rel_depth_diff"],
+                                    max_reproj_error=settings["max_reproj_error"],
+                                    min_views=settings["min_views"], dedup=settings["dedup"],
+                                    masks=view_masks if mask_files else None,
+                                    progress=lambda i: bar.update(1))
+        finally:
+            for f in colors:
+                f.cancel()
     if result.stats["num_points"] == 0:
         logger.warning("fusion kept no points; the PLY is empty (try a lower min_confidence or min_views)")
     write_ply(output, result.points, result.colors, result.normals)

@@ -64,8 +64,7 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         if m.startswith("cider-adapt"):
             t = time.time()
             adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False,
-                                 sparse_weight=0.0 if m == "cider-adapt-photo" else None,
-                                 calibration_textureless=args.adapt_calibration_textureless)
+                                 sparse_weight=0.0 if m == "cider-adapt-photo" else None)
             adapted["wall_seconds"] = time.time() - t
         t = time.time()
         ck = None if adapted is not None and not adapted["kept_original"] else args.checkpoint
@@ -136,8 +135,6 @@ def main(argv=None):
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
     ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")
-    ap.add_argument("--adapt-calibration-textureless", type=float, default=None,
-                    help="`cider adapt`'s calibration weight on textureless pixels (relative; default: the preset's).")
     ap.add_argument("--tag", default=None, help="Name the results METHOD-TAG (workspace OUT/SET/METHOD-TAG), "
                                                 "e.g. to measure another --checkpoint beside the shipped one.")
     args = ap.parse_args(argv)

@@ -68,31 +68,13 @@ confs = {
              "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 20,
              "patience": 3, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
              "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 1, "smoothness": 0.01, "sparse": 1.0,
-             "calibration": 1.0, "calibration_textureless": 1.0},
+             "calibration": 1.0},
     "default": {"iterations": 300, "max_minutes": 10.0, "crop": (256, 192), "num_views": 4, "num_depths": 64,
                 "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 25,
                 "patience": 4, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
                 "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 2, "smoothness": 0.01, "sparse": 1.0,
-                "calibration": 1.0, "calibration_textureless": 1.0},
+                "calibration": 1.0},
 }
-
-#: Local intensity standard deviation (of [0, 1] grey values, over a feature pixel's 4x4 image
-#: pixels and its 3x3 neighbours) below which a pixel counts as textureless for the calibration term.
-TEXTURELESS_STD = 0.02
-
-
-def calibration_weights(images, textureless_weight: float):
-    """(B, h, w) per-pixel weights of the calibration term: ``textureless_weight`` where the
-    reference crop (``images[:, 0]``, (B, N, 3, H, W) in [0, 1]) has no texture, 1 elsewhere.
-
-    The photometric loss carries no signal there, so the confidence should not move at all."""
-    import torch.nn.functional as F
-
-    grey = images[:, 0].mean(1, keepdim=True)
-    m, m2 = F.avg_pool2d(grey, 4), F.avg_pool2d(grey * grey, 4)
-    std = F.max_pool2d((m2 - m * m).clamp_min(0).sqrt(), 3, stride=1, padding=1)[:, 0]
-    return torch.where(std < TEXTURELESS_STD, torch.as_tensor(float(textureless_weight), dtype=std.dtype),
-                       torch.ones((), dtype=std.dtype))
 
 
 def adapted_weights_path(root) -> Path:
@@ -338,7 +320,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
          max_minutes: float | None = None, lr: float | None = None, num_depths: int | None = None,
          crop: tuple[int, int] | None = None, sparse_weight: float | None = None,
          smoothness_weight: float | None = None, calibration_weight: float | None = None,
-         calibration_textureless: float | None = None, seed: int = 0, device: str = "auto",
+         seed: int = 0, device: str = "auto",
          overwrite: bool = False, progress: bool = True) -> dict:
     """Fine-tune the network on the workspace's photos; returns a summary dict.
 
@@ -356,8 +338,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     c = dict(confs[conf])
     for k, v in (("iterations", iterations), ("max_minutes", max_minutes), ("lr", lr),
                  ("num_depths", num_depths), ("crop", crop), ("sparse", sparse_weight),
-                 ("smoothness", smoothness_weight), ("calibration", calibration_weight),
-                 ("calibration_textureless", calibration_textureless)):
+                 ("smoothness", smoothness_weight), ("calibration", calibration_weight)):
         if v is not None:
             c[k] = v
     c["crop"] = list(c["crop"])
@@ -451,12 +432,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         if teacher is not None:
             with torch.inference_mode():
                 conf0 = _forward(teacher, b, c["num_depths"], dev, all_heads=False)["confidence"]
-            diff = (out["confidence"] - conf0.clone()).abs()
-            if c.get("calibration_textureless", 1.0) != 1.0:
-                wt = calibration_weights(b["images"], c["calibration_textureless"]).to(diff)
-                calib = (diff * wt).sum() / wt.sum()
-            else:
-                calib = diff.mean()
+            calib = (out["confidence"] - conf0.clone()).abs().mean()
             loss = loss + c["calibration"] * calib
             terms["calibration"] = float(calib.detach())
         opt.zero_grad(set_to_none=True)

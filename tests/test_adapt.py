@@ -274,19 +274,3 @@ def test_reconstruct_adapt_runs_adapt_between_sfm_and_depth(tmp_path, monkeypatc
     calls.clear()
     r = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "p"), str(tmp_path / "o")])
     assert r.exit_code == 0 and calls == ["sfm", "depth", "fuse"]
-
-
-def test_calibration_weights_mark_textureless_pixels():
-    """Feature pixels whose 4x4 image block and neighbours are flat get the textureless weight."""
-    from cider_pipeline.adapt import TEXTURELESS_STD, calibration_weights
-    g = torch.Generator().manual_seed(0)
-    images = torch.full((1, 2, 3, 32, 48), 0.02)                       # black-ish and flat
-    images[..., 24:] = torch.rand(1, 2, 3, 32, 24, generator=g)        # right half textured
-    images[:, 1] = torch.rand(1, 3, 32, 48, generator=g)               # sources do not count
-    w = calibration_weights(images, 5.0)
-    assert w.shape == (1, 8, 12)
-    assert bool((w[0, :, :5] == 5.0).all())       # flat, and no textured neighbour block
-    assert bool((w[0, :, 5:] == 1.0).all())       # textured, or next to texture
-    faint = torch.full((1, 2, 3, 32, 48), 0.5)
-    faint[..., ::2] += 0.5 * TEXTURELESS_STD      # a stripe pattern of std 0.25 x the threshold
-    assert bool((calibration_weights(faint, 3.0) == 3.0).all())

@@ -12,6 +12,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
+from . import geometry as _geometry
 from .geometry import homography_warp
 
 
@@ -151,6 +152,8 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
     chunks = []
     ref_vol = ref_feat.unsqueeze(2)
     per = C // groups if similarity == "agc" else 1
+    if _geometry.CHANNELS_LAST_SAMPLING and ref_feat.device.type == "cpu":  # once, not per chunk
+        srcs = [s.contiguous(memory_format=torch.channels_last) for s in srcs]
     for d0 in range(0, D, depth_chunk):
         d1 = min(D, d0 + depth_chunk)
         dep = depths[:, d0:d1]

@@ -154,6 +154,12 @@ def feature_intrinsics(K: Tensor) -> Tensor:
     return Kf
 
 
+#: Sample CPU feature maps in channels-last layout: the same values, about 2 x faster (ATen's CPU
+#: bilinear sampler then reads each corner's C channels from one run of memory instead of C planes;
+#: ``tests/model/test_model_geometry.py``, docs/BENCHMARKS.md).
+CHANNELS_LAST_SAMPLING = True
+
+
 def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                     K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor,
                     out_hw: Optional[tuple[int, int]] = None, return_mask: bool = False):
@@ -243,6 +249,8 @@ def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tenso
     u_c = torch.where(in_front, u_s.clamp(-2.0, Ws + 2.0), outside)
     v_c = torch.where(in_front, v_s.clamp(-2.0, Hs + 2.0), outside)
     grid = torch.stack((2.0 * u_c / Ws - 1.0, 2.0 * v_c / Hs - 1.0), dim=-1)  # (B, D, HW, 2)
+    if CHANNELS_LAST_SAMPLING and src_feat.device.type == "cpu":
+        src_feat = src_feat.contiguous(memory_format=torch.channels_last)
     warped = F.grid_sample(src_feat, grid.view(B, D * H, W, 2), mode="bilinear",
                            padding_mode="zeros", align_corners=False)
     warped = warped.view(B, C, D, H, W)

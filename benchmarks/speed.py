@@ -242,18 +242,24 @@ def fusion(args) -> dict:
     ours_ply = Path(args.out_dir) / "ours.ply"
     colmap_ply = Path(args.out_dir) / "colmap.ply"
     ours_ply.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    s = fuse.main(ws, output=ours_ply, overwrite=True, progress=False)
-    t_ours = time.perf_counter() - t0
     o = pycolmap.StereoFusionOptions()
-    o.min_num_pixels = s["settings"]["min_views"]       # the same consistency rules where COLMAP has them
-    o.max_reproj_error = s["settings"]["max_reproj_error"]
-    o.max_depth_error = s["settings"]["max_rel_depth_diff"]
-    t0 = time.perf_counter()
-    rec = pycolmap.stereo_fusion(colmap_ply, ws, input_type="geometric", options=o, output_type="ply")
-    t_colmap = time.perf_counter() - t0
-    res = {"workspace": str(ws), "ours": {"seconds": t_ours, "points": s["num_points"]},
-           "colmap": {"seconds": t_colmap, "points": rec.num_points3D(),
+    times = {"ours": [], "colmap": []}
+    for _ in range(max(1, args.repeats)):   # alternating, so that load changes hit both alike
+        t0 = time.perf_counter()
+        s = fuse.main(ws, output=ours_ply, overwrite=True, progress=False)
+        times["ours"].append(time.perf_counter() - t0)
+        o.min_num_pixels = s["settings"]["min_views"]       # the same consistency rules where COLMAP has them
+        o.max_reproj_error = s["settings"]["max_reproj_error"]
+        o.max_depth_error = s["settings"]["max_rel_depth_diff"]
+        t0 = time.perf_counter()
+        rec = pycolmap.stereo_fusion(colmap_ply, ws, input_type="geometric", options=o, output_type="ply")
+        times["colmap"].append(time.perf_counter() - t0)
+    t_ours, t_colmap = min(times["ours"]), min(times["colmap"])
+    res = {"workspace": str(ws), "repeats": len(times["ours"]),
+           "ours": {"seconds": t_ours, "first_seconds": times["ours"][0], "all_seconds": times["ours"],
+                    "points": s["num_points"]},
+           "colmap": {"seconds": t_colmap, "first_seconds": times["colmap"][0], "all_seconds": times["colmap"],
+                      "points": rec.num_points3D(),
                       "options": {"min_num_pixels": o.min_num_pixels, "max_reproj_error": o.max_reproj_error,
                                   "max_depth_error": o.max_depth_error, "max_normal_error": o.max_normal_error}}}
     res["time_ratio_colmap_over_ours"] = t_colmap / t_ours
@@ -379,6 +385,8 @@ def main(argv=None) -> None:
     f.add_argument("--images", default=None)
     f.add_argument("--masks", default=None)
     f.add_argument("--out-dir", default="bench/speed_fusion")
+    f.add_argument("--repeats", type=int, default=3,
+                   help="runs of each fuser, alternating; the fastest is reported (the first too)")
     f.add_argument("--out", default=None)
     s_ = sub.add_parser("sfm", help="SfM stage times")
     s_.add_argument("--sets", default="dtu_scan37,fountain-P11")

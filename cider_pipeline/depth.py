@@ -223,14 +223,42 @@ def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device,
     return out["depth"][0].float().cpu().numpy(), out["confidence"][0].float().cpu().numpy()
 
 
+def read_depth_camera(root: Path, view: ws.View) -> Camera:
+    """The camera of a view's depth map, from ``depth/NNNNNNNN_cam.txt`` and the map's size."""
+    from .geometry import camera_from_mvsnet
+    from .io.pfm import read_pfm
+
+    p = ws.depth_paths(root, view.index)
+    h, w = read_pfm(p["depth"]).shape[:2]
+    E, K, rng = mvsnet.read_cam(p["cam"])
+    return camera_from_mvsnet(E, K, w, h, name=view.name, depth_range=rng)
+
+
+def write_color_map(root: Path, view: ws.View, cam: Camera, image: np.ndarray | None = None) -> None:
+    """``depth/NNNNNNNN_color.png``: the view's image resampled onto the depth map's grid
+    (:func:`~cider_pipeline.fuse.colors_at_depth_resolution`), what ``cider fuse`` colours the
+    points with, so that fusion need not decode the photos again.  ``image``: the decoded photo,
+    if at hand."""
+    from .fuse import colors_at_depth_resolution
+
+    if image is None:
+        image = read_image(view.image_path)
+    image_cam = view.camera
+    if (image_cam.width, image_cam.height) != (image.shape[1], image.shape[0]):
+        image_cam = image_cam.resized_to(image.shape[1], image.shape[0])
+    write_image(ws.depth_paths(root, view.index)["color"], colors_at_depth_resolution(image, image_cam, cam))
+
+
 def write_view_outputs(root: Path, view: ws.View, depth: np.ndarray, conf: np.ndarray,
-                       cam: Camera, depth_range: tuple[float, float]) -> None:
-    """Write a view's depth, confidence, camera, previews and COLMAP-format maps (atomically)."""
+                       cam: Camera, depth_range: tuple[float, float], image: np.ndarray | None = None) -> None:
+    """Write a view's depth, confidence, camera, colours, previews and COLMAP-format maps
+    (atomically; ``image``: the decoded photo, if at hand)."""
     from .geometry import normals_from_depth
     from .io.colmap import write_colmap_array
     from .preview import confidence_preview, depth_preview
 
     p = ws.depth_paths(root, view.index)
+    write_color_map(root, view, cam, image)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
     conf = np.clip(np.nan_to_num(conf), 0, 1).astype(np.float32)
     write_image(p["depth_png"], depth_preview(depth, *depth_range))
@@ -405,13 +433,16 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         confmap = confmap[: cam.height, : cam.width]
         if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
             ws.write_record(root, "depth", {"settings": settings, "views": done})
-        write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range)
+        write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
         done[str(v.index)] = key
         ws.write_record(root, "depth", {"settings": settings, "views": done})
         for i in list(cache):  # keep the cache small: images of nearby views are reused
             if i not in [v.index] + srcs:
                 del cache[i]
     ws.write_record(root, "depth", {"settings": settings, "views": done})
+    for i in skipped:  # up to date, but made before colour maps existed: add them
+        if not ws.depth_paths(root, i)["color"].exists():
+            write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
     write_colmap_configs(root, views, c["num_views"] - 1)
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),

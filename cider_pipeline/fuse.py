@@ -404,11 +404,25 @@ def jpeg_reduction(path, image_cam: Camera, depth_cam: Camera) -> int:
     return 1
 
 
-def colors_of_view(path, image_cam: Camera, depth_cam: Camera) -> np.ndarray:
-    """A view's colours at the depth resolution (:func:`colors_at_depth_resolution`), a JPEG
-    decoded reduced where the depth resolution allows (:func:`jpeg_reduction`): libjpeg's
-    scaled decoding instead of decoding whole and averaging: within 8 grey levels of it, mean < 0.5
-    (``tests/test_fuse.py``)."""
+def colors_of_view(path, image_cam: Camera, depth_cam: Camera, color_map=None) -> np.ndarray:
+    """A view's colours at the depth resolution (:func:`colors_at_depth_resolution`).
+
+    ``color_map``: the colour map ``cider depth`` wrote (``depth/NNNNNNNN_color.png``), used
+    when it exists, is not older than the image and has the depth map's size (no photo to
+    decode).  Otherwise the image is decoded, a JPEG reduced where the depth resolution allows
+    (:func:`jpeg_reduction`): libjpeg's scaled decoding instead of decoding whole and averaging,
+    within 8 grey levels of it, mean < 0.5 (``tests/test_fuse.py``)."""
+    if color_map is not None:
+        try:
+            cm = Path(color_map)
+            if cm.exists() and cm.stat().st_mtime_ns >= Path(path).stat().st_mtime_ns:
+                colors = read_image(cm)
+                if colors.shape[:2] == (depth_cam.height, depth_cam.width):
+                    return colors
+                logger.warning("%s: size %dx%d is not the depth map's; colours from the image", cm,
+                               colors.shape[1], colors.shape[0])
+        except (OSError, CiderError):
+            logger.warning("%s: unreadable; colours from the image", color_map)
     f = jpeg_reduction(path, image_cam, depth_cam)
     cam = image_cam if f == 1 else image_cam.resized_to(image_cam.width // f, image_cam.height // f)
     return colors_at_depth_resolution(read_image(path, reduce=f), cam, depth_cam)
@@ -560,7 +574,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         loaded = list(tqdm(pool.map(load, present), total=len(present), desc="fuse: load", unit="view",
                            disable=not progress))
         depths, confs_, cameras, view_masks = (list(x) for x in zip(*loaded))
-        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam) for v, cam in zip(present, cameras)]
+        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam, ws.depth_paths(root, v.index)["color"])
+                  for v, cam in zip(present, cameras)]
         try:
             with tqdm(total=len(present), desc="fuse", unit="view", disable=not progress) as bar:
                 result = fuse_views(depths, confs_, cameras, colors, sources,

@@ -18,6 +18,7 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       depth/NNNNNNNN_conf.pfm     confidence of view N (float32 in [0, 1])
       depth/NNNNNNNN_cam.txt      the camera of the depth map's own resolution
       depth/NNNNNNNN_depth.png    preview: coloured depth;  NNNNNNNN_conf.png: preview of confidence
+      depth/NNNNNNNN_color.png    the view's image at the depth map's resolution (the fused colours)
       fused.ply                   fused, coloured point cloud with normals (binary PLY)
       adapt/cider.pt              network weights adapted to this workspace (`cider adapt`), used by depth
       adapt/log.jsonl             the adaptation's log (adapt/state.pt while it runs: resume)
@@ -74,6 +75,7 @@ def depth_paths(root, index: int) -> dict[str, Path]:
         "cam": d / f"{stem}_cam.txt",
         "depth_png": d / f"{stem}_depth.png",
         "conf_png": d / f"{stem}_conf.png",
+        "color": d / f"{stem}_color.png",
     }
 
 

@@ -142,3 +142,47 @@ def test_depth_restores_the_callers_determinism_setting(tiny_workspace):
     assert not torch.are_deterministic_algorithms_enabled()
     depth.main(tiny_workspace, method="planesweep", max_size=64, num_depths=8, num_views=2, progress=False)
     assert not torch.are_deterministic_algorithms_enabled()  # training later in the process stays fast
+
+
+def test_depth_writes_colour_maps_that_fuse_uses(tiny_workspace, caplog):
+    """`cider depth` writes each view's image at the depth resolution; `cider fuse` colours the
+    points from it (the same PLY, byte for byte, as decoding the PNG photos) and falls back to the
+    photo when the map is missing, older than the photo or of another size; a rerun of depth on
+    up-to-date maps only adds missing colour maps."""
+    import os
+
+    from cider_pipeline import depth as depth_stage
+    from cider_pipeline import fuse
+    from cider_pipeline.depth import read_depth_camera
+    from cider_pipeline.io.images import read_image
+
+    root = tiny_workspace
+    depth_stage.main(root, num_depths=8, max_size=64, progress=False)
+    views = ws.load_views(root)
+    for v in views:
+        cam = read_depth_camera(root, v)
+        cmap = read_image(ws.depth_paths(root, v.index)["color"])
+        np.testing.assert_array_equal(cmap, fuse.colors_of_view(v.image_path, v.camera, cam))
+    summary = fuse.main(root, min_views=1, min_confidence=0.0, progress=False)
+    assert summary["num_points"] > 100
+    with_maps = (root / "fused.ply").read_bytes()
+    for v in views:
+        ws.depth_paths(root, v.index)["color"].unlink()
+    fuse.main(root, min_views=1, min_confidence=0.0, progress=False, overwrite=True)
+    assert (root / "fused.ply").read_bytes() == with_maps
+
+    summary = depth_stage.main(root, num_depths=8, max_size=64, progress=False)
+    assert summary["computed"] == 0 and all(ws.depth_paths(root, v.index)["color"].exists() for v in views)
+
+    v = views[0]
+    cam = read_depth_camera(root, v)
+    cpath = ws.depth_paths(root, v.index)["color"]
+    photo = fuse.colors_of_view(v.image_path, v.camera, cam)
+    write_image(cpath, np.zeros_like(photo))
+    assert not fuse.colors_of_view(v.image_path, v.camera, cam, cpath).any()          # the map is used
+    st = os.stat(v.image_path)
+    os.utime(cpath, ns=(st.st_atime_ns, st.st_mtime_ns - 10**9))                        # older than the photo
+    np.testing.assert_array_equal(fuse.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
+    write_image(cpath, np.zeros((cam.height + 1, cam.width, 3), np.uint8))                # another size
+    np.testing.assert_array_equal(fuse.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
+    assert "is not the depth map's" in caplog.text

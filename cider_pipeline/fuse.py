@@ -145,8 +145,9 @@ class _Views:
         self.sentinel = total - 1
         self.valid = np.zeros(total, bool)
         self.X = np.zeros((3, total))
-        self.normal = np.zeros((3, total))
+        self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
         self.used = np.zeros(total, bool)
+        self._depths, self._cameras = depths, cameras
 
         def fill(i):  # independent per view: in threads (numpy releases the GIL)
             self._fill(i, depths[i], valid[i], cameras[i])
@@ -155,19 +156,34 @@ class _Views:
             list(pool.map(fill, range(len(depths))))
 
     def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
-        from .geometry import normals_from_depth
-
         a, b = self.offset[i], self.offset[i + 1]
         self.valid[a:b] = valid.ravel()
         rows, cols = np.nonzero(valid)
         flat = a + rows * depth.shape[1] + cols
         X = _backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
-        n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
-                                   pixels=(rows, cols)).astype(np.float64)
-        R = cam.R
         for j in range(3):
             self.X[j, flat] = X[j]
-            self.normal[j, flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
+
+    def normals_at(self, pixels: np.ndarray) -> np.ndarray:
+        """The (3, total) world normals table, filled at the global ``pixels`` (only the fused
+        points' pixels need normals: computed per pixel from its neighbourhood, so a subset gives
+        the same values as all valid pixels)."""
+        from .geometry import normals_from_depth
+
+        need = np.zeros(self.valid.size, bool)
+        need[pixels] = True
+        for i, (depth, cam) in enumerate(zip(self._depths, self._cameras)):
+            a, b = self.offset[i], self.offset[i + 1]
+            flat = np.flatnonzero(need[a:b])
+            if not flat.size:
+                continue
+            rows, cols = np.divmod(flat, depth.shape[1])
+            n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                       pixels=(rows, cols)).astype(np.float64)
+            R = cam.R
+            for j in range(3):
+                self.normal[j, a + flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
+        return self.normal
 
 
 class _SourceGeometry:
@@ -352,7 +368,7 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
         return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
 
     points = (sums(V.X) / k).astype(np.float32)
-    sum_nrm = sums(V.normal)
+    sum_nrm = sums(V.normals_at(pix))
     norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
     normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
     col = np.clip(np.round(sums(_color_table(colors, depths, V.sentinel + 1)) / k), 0, 255).astype(np.uint8)

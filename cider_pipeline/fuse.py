@@ -250,9 +250,10 @@ def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
 
 
 def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
-    """(3, total) float64 colours of all views' pixels, concatenated like :class:`_Views`
-    (grey 128 for views without colours); resolves colour futures, checking their shapes."""
-    table = np.full((3, total), 128.0)
+    """(3, total) uint8 colours of all views' pixels, concatenated like :class:`_Views`
+    (grey 128 for views without colours); resolves colour futures, checking their shapes.
+    (uint8, not float: an eighth of the memory to gather from, the same exact integer sums.)"""
+    table = np.full((3, total), 128, np.uint8)
     if colors is None:
         return table
     a = 0

@@ -283,7 +283,7 @@ def test_read_only_output_folder_even_as_root(tiny_workspace, tmp_path, monkeypa
     code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
     assert code == 1
     line = one_line_error(out)
-    assert "depth/00000000_depth.png: Read-only file system; write the results to a writable folder" in line
+    assert "depth/00000000_color.png: Read-only file system; write the results to a writable folder" in line  # the first file a view writes
     assert snapshot(ws) == before and temporary_files(ws) == []
 
 

@@ -63,7 +63,7 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         adapted = None
         if m.startswith("cider-adapt"):
             t = time.time()
-            adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False,
+            adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False, ema=args.adapt_ema,
                                  sparse_weight=0.0 if m == "cider-adapt-photo" else None)
             adapted["wall_seconds"] = time.time() - t
         t = time.time()
@@ -135,6 +135,7 @@ def main(argv=None):
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
     ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")
+    ap.add_argument("--adapt-ema", type=float, default=None, help="`cider adapt --ema` for cider-adapt*.")
     ap.add_argument("--tag", default=None, help="Name the results METHOD-TAG (workspace OUT/SET/METHOD-TAG), "
                                                 "e.g. to measure another --checkpoint beside the shipped one.")
     args = ap.parse_args(argv)

@@ -68,12 +68,12 @@ confs = {
              "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 20,
              "patience": 3, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
              "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 1, "smoothness": 0.01, "sparse": 1.0,
-             "calibration": 1.0},
+             "calibration": 1.0, "ema": 0.0},
     "default": {"iterations": 300, "max_minutes": 10.0, "crop": (256, 192), "num_views": 4, "num_depths": 64,
                 "max_size": 1600, "lr": 1e-4, "val_fraction": 0.2, "val_crops": 2, "val_every": 25,
                 "patience": 4, "min_overlap": 20, "min_improvement": 0.0, "log_every": 10,
                 "ssim_alpha": 0.85, "gradient": 0.5, "best_k": 2, "smoothness": 0.01, "sparse": 1.0,
-                "calibration": 1.0},
+                "calibration": 1.0, "ema": 0.0},
 }
 
 
@@ -320,7 +320,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
          max_minutes: float | None = None, lr: float | None = None, num_depths: int | None = None,
          crop: tuple[int, int] | None = None, sparse_weight: float | None = None,
          smoothness_weight: float | None = None, calibration_weight: float | None = None,
-         seed: int = 0, device: str = "auto",
+         ema: float | None = None, seed: int = 0, device: str = "auto",
          overwrite: bool = False, progress: bool = True) -> dict:
     """Fine-tune the network on the workspace's photos; returns a summary dict.
 
@@ -338,12 +338,12 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     c = dict(confs[conf])
     for k, v in (("iterations", iterations), ("max_minutes", max_minutes), ("lr", lr),
                  ("num_depths", num_depths), ("crop", crop), ("sparse", sparse_weight),
-                 ("smoothness", smoothness_weight), ("calibration", calibration_weight)):
+                 ("smoothness", smoothness_weight), ("calibration", calibration_weight), ("ema", ema)):
         if v is not None:
             c[k] = v
     c["crop"] = list(c["crop"])
-    if c["iterations"] < 0 or c["num_depths"] < 2 or c["lr"] <= 0:
-        raise CiderError("adapt: --iterations must be >= 0, --num-depths >= 2 and --lr > 0")
+    if c["iterations"] < 0 or c["num_depths"] < 2 or c["lr"] <= 0 or not 0 <= c["ema"] < 1:
+        raise CiderError("adapt: --iterations must be >= 0, --num-depths >= 2, --lr > 0 and --ema in [0, 1)")
     root = Path(workspace_dir)
     data = AdaptData(root, c)
     if len(data.usable) < 2:
@@ -372,6 +372,9 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
 
         teacher = for_inference(copy.deepcopy(model).eval())
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
+    # ema > 0: validate (and write) an exponential moving average of the weights, not the
+    # weights of the last step; `shadow` is the network that holds the average
+    shadow = copy.deepcopy(model) if c["ema"] else None
     val_samples = data.validation_samples(val_views, c["val_crops"], seed)
     it, bad, best_state = 0, 0, None
     initial = best = None
@@ -389,6 +392,8 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
             initial, best = st["initial_val"], st["best_val"]
             best_seen, rejected = float(st["best_seen"]), bool(st["rejected"])
             best_state = st["best_model"]
+            if shadow is not None:
+                shadow.load_state_dict(st["ema_model"])
             logger.info("adapt: resuming at iteration %d", it)
     if initial is None:
         initial = validate(model, val_samples, c, dev)
@@ -400,11 +405,13 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     def admissible(v):  # not worse than the start at the held-out SfM keypoints
         return kb is None or v.get("keypoint_rel_error") is None or v["keypoint_rel_error"] <= kb
 
+    judged = model if shadow is None else shadow  # the weights that are validated and written
+
     def consider(v):
         nonlocal best, best_state, rejected
         if v["photometric"] < best["photometric"]:
             if admissible(v):
-                best, best_state = v, copy.deepcopy(model.state_dict())
+                best, best_state = v, copy.deepcopy(judged.state_dict())
             else:
                 rejected = True
     adir.mkdir(parents=True, exist_ok=True)
@@ -421,9 +428,10 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         with atomic_path(state_path) as tmp:
             torch.save({"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "iteration": it, "bad": bad, "initial_val": initial, "best_val": best,
-                        "best_seen": best_seen, "rejected": rejected, "best_model": best_state}, tmp)
+                        "best_seen": best_seen, "rejected": rejected, "best_model": best_state,
+                        **({"ema_model": shadow.state_dict()} if shadow is not None else {})}, tmp)
 
-    ema = None
+    loss_avg = None
     while it < c["iterations"]:
         rng = np.random.default_rng([seed, it])
         ref = train_views[int(rng.integers(len(train_views)))]
@@ -438,17 +446,21 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if shadow is not None:
+            with torch.no_grad():
+                for a, p_ in zip(shadow.parameters(), model.parameters()):
+                    a.mul_(c["ema"]).add_(p_, alpha=1 - c["ema"])
         it += 1
         bar.update(1)
         lv = float(loss.detach())
-        ema = lv if ema is None else 0.9 * ema + 0.1 * lv
-        bar.set_postfix(loss=f"{ema:.4f}", val=f"{best['photometric']:.4f}")
+        loss_avg = lv if loss_avg is None else 0.9 * loss_avg + 0.1 * lv
+        bar.set_postfix(loss=f"{loss_avg:.4f}", val=f"{best['photometric']:.4f}")
         if it % c["log_every"] == 0:
-            log.write(json.dumps({"iter": it, "loss": lv, "loss_ema": ema, **terms,
+            log.write(json.dumps({"iter": it, "loss": lv, "loss_ema": loss_avg, **terms,
                                   "elapsed_s": time.time() - t0}) + "\n")
             log.flush()
         if it % c["val_every"] == 0 or it == c["iterations"]:
-            v = validate(model, val_samples, c, dev)
+            v = validate(judged, val_samples, c, dev)
             log.write(json.dumps({"iter": it, "val": v}) + "\n")
             log.flush()
             consider(v)
@@ -462,7 +474,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
                 break
         if c["max_minutes"] is not None and time.time() - t0 > 60 * c["max_minutes"]:
             stopped = "time limit"
-            consider(validate(model, val_samples, c, dev))
+            consider(validate(judged, val_samples, c, dev))
             break
     bar.close()
     log.close()

@@ -337,6 +337,9 @@ ADAPT_HELP = {
 @click.option("--smoothness-weight", type=float, default=None, help="Weight of the smoothness term (default 0.01).")
 @click.option("--calibration-weight", type=float, default=None,
               help="Weight of the term that keeps the confidence at the starting network's (default 1).")
+@click.option("--ema", type=float, default=None,
+              help="Validate and write an exponential moving average of the weights with this decay "
+                   "(e.g. 0.98; default 0 = the weights of the last step).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--overwrite", is_flag=True, help="Adapt again even when the workspace's result is up to date.")

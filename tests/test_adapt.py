@@ -186,6 +186,63 @@ def test_interrupted_adapt_resumes_to_the_same_weights(scene_ws, tmp_path, monke
             assert torch.allclose(x, y, atol=1e-6), k
 
 
+def test_ema_holds_the_moving_average_of_the_steps_and_resumes(scene_ws, monkeypatch):
+    # ema = d: the validated (and written) weights are a_k = d a_(k-1) + (1 - d) p_k over the
+    # weights p_k after each optimizer step, a_0 the start; the average survives an interruption
+    root, _ = scene_ws
+    conf = dict(adapt.confs["fast"], val_every=2, patience=100)
+    monkeypatch.setitem(adapt.confs, "fast", conf)
+    steps = []
+
+    class Recording(torch.optim.Adam):
+        def step(self, *a, **k):
+            out = super().step(*a, **k)
+            steps.append([p.detach().clone() for g in self.param_groups for p in g["params"]])
+            return out
+
+    monkeypatch.setattr(torch.optim, "Adam", Recording)
+    # every validation better than the last: the weights of the final one are written
+    scores = iter([{"photometric": 0.5 - 0.1 * k, "keypoint_rel_error": None} for k in range(5)])
+    monkeypatch.setattr(adapt, "validate", lambda *a, **k: next(scores))
+    calls = {"n": 0}
+    orig = adapt.AdaptData.sample
+
+    def flaky(self, i, rng):
+        calls["n"] += 1
+        if calls["n"] == 7:  # 2 validation crops, then one per iteration: stop in iteration 5
+            raise KeyboardInterrupt
+        return orig(self, i, rng)
+
+    monkeypatch.setattr(adapt.AdaptData, "sample", flaky)
+    kw = _quick(iterations=6, lr=1e-3, ema=0.5)
+    with pytest.raises(KeyboardInterrupt):
+        adapt.main(root, "fast", **kw)
+    st = torch.load(root / "adapt" / "state.pt", map_location="cpu", weights_only=True)
+    assert st["iteration"] == 4 and len(steps) == 4
+    start, _ = load_checkpoint(PACKAGED_CHECKPOINT)
+    names = [n for n, _ in start.named_parameters()]
+
+    def average(ws_):
+        avg = [p.detach().clone() for p in start.parameters()]
+        for w in ws_:
+            avg = [0.5 * a + 0.5 * p for a, p in zip(avg, w)]
+        return avg
+
+    for n, a, last in zip(names, average(steps), steps[-1]):
+        assert torch.allclose(st["ema_model"][n], a, atol=1e-6), n
+        assert torch.equal(st["model"][n], last), n
+    assert any(not torch.allclose(st["ema_model"][n], st["model"][n]) for n in names)
+    # resumed from the state, the average goes on over steps 5 and 6 and is what is written
+    monkeypatch.setattr(adapt.AdaptData, "sample", orig)
+    res = adapt.main(root, "fast", **kw)
+    assert res["iterations"] == 6 and not res["kept_original"] and len(steps) == 6
+    written, _ = load_checkpoint(adapt.adapted_weights_path(root))
+    for n, a in zip(names, average(steps)):
+        assert torch.allclose(written.state_dict()[n], a, atol=1e-6), n
+    with pytest.raises(Exception, match="--ema"):
+        adapt.main(root, "fast", **_quick(ema=1.0))
+
+
 def test_depth_uses_adapted_weights_unless_told_otherwise(scene_ws, wrong_checkpoint):
     root, _ = scene_ws
     out = adapt.adapted_weights_path(root)

@@ -151,6 +151,10 @@ def test_adapt_skips_when_done_and_reruns_when_settings_change(scene_ws):
     assert r2.get("skipped") and not r1.get("skipped")
     r3 = adapt.main(root, "fast", **_quick(iterations=2, lr=5.0))
     assert not r3.get("skipped") and r3["iterations"] == 2
+    # ema off leaves the settings (and so the key) of the runs from before the option existed
+    assert "ema" not in ws.read_record(root, "adapt")["settings"]
+    r4 = adapt.main(root, "fast", **_quick(iterations=2, lr=5.0, ema=0.5))
+    assert not r4.get("skipped") and ws.read_record(root, "adapt")["settings"]["ema"] == 0.5
 
 
 def test_interrupted_adapt_resumes_to_the_same_weights(scene_ws, tmp_path, monkeypatch):

@@ -8,8 +8,7 @@
 
 ``inference``: for each model preset x size x D (N views, random weights, ``for_inference``
 applied) one child process builds the network and random inputs, runs a warm-up forward at a
-small size, then one timed forward (``--repeats`` for more), with glibc's mmap threshold fixed
-as `cider depth` fixes it (``--dynamic-mmap``: not).  Reported per run: wall time of the
+small size, then one timed forward (``--repeats`` for more).  Reported per run: wall time of the
 forward, the child's peak RSS (``ru_maxrss``) and its RSS just before the timed forward
 ("base"), so ``peak - base`` is the forward's own working memory; each as a ratio to the Base
 model of the same size and D measured in the same invocation.  FLOPs of the forward are counted
@@ -96,9 +95,7 @@ def child(args) -> dict:
 
     from cider_pipeline.model import CIDER, PRESETS
     from cider_pipeline.model.optimize import for_inference
-    from cider_pipeline.utils import fix_mmap_threshold
 
-    fixed_mmap = False if args.dynamic_mmap else fix_mmap_threshold()  # as `cider depth` does
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
@@ -134,8 +131,7 @@ def child(args) -> dict:
     res = {"model": args.model, "size": args.size, "num_depths": args.num_depths, "views": args.views,
            "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-           "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
-           "fixed_mmap_threshold": fixed_mmap}
+           "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab}
     res["forward_rss"] = res["peak_rss"] - base_rss
     if dev.type == "cuda":
         res["peak_gpu"] = torch.cuda.max_memory_allocated()
@@ -172,8 +168,6 @@ def run_child(model, size, D, args) -> dict:
         cmd.append("--no-channels-last")
     if args.depth_slab is not None:
         cmd += ["--depth-slab", str(args.depth_slab)]
-    if args.dynamic_mmap:
-        cmd.append("--dynamic-mmap")
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
@@ -374,8 +368,6 @@ def main(argv=None) -> None:
     a.add_argument("--depth-slab", type=int, default=None,
                    help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
                         "the network's default_depth_slab)")
-    a.add_argument("--dynamic-mmap", action="store_true",
-                   help="leave glibc's mmap threshold dynamic (`cider depth` fixes it: utils.fix_mmap_threshold)")
     a.add_argument("--out", default=None, help="JSON output path")
     c = sub.add_parser("_child")
     c.add_argument("--model")
@@ -387,7 +379,6 @@ def main(argv=None) -> None:
     c.add_argument("--device", default="cpu")
     c.add_argument("--no-channels-last", action="store_true")
     c.add_argument("--depth-slab", type=int, default=None)
-    c.add_argument("--dynamic-mmap", action="store_true")
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
     f.add_argument("workspace")
     f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")

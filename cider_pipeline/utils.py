@@ -114,30 +114,3 @@ def match_by_name(names, targets, keys, on_ambiguous=None) -> dict[str, str]:
             elif ts and on_ambiguous is not None:
                 on_ambiguous(ns, ts)
     return out
-
-
-MMAP_THRESHOLD = 1 << 20  # bytes: larger blocks get their own pages, returned to the system when freed
-
-
-def fix_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
-    """Fix glibc's mmap threshold for this process (``mallopt(M_MMAP_THRESHOLD)``, as the
-    environment variable ``MALLOC_MMAP_THRESHOLD_`` would); True if it was set.
-
-    By default glibc raises the threshold to the size of each large block freed (up to 32 MiB),
-    after which blocks of that size come from the heap and stay in the process when freed.
-    The network's inference allocates and frees many blocks of a few MiB, and whether they
-    end up in the heap depends on the order in which threads free them: peak memory of the same
-    forward pass was 2.61 or 3.11 GiB from one run to the next (docs/BENCHMARKS.md).  With the
-    threshold fixed, every block above it is mapped and unmapped on its own.  A no-op (False)
-    where the C library is not glibc.
-    """
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    M_MMAP_THRESHOLD = -3
-    return bool(mallopt(M_MMAP_THRESHOLD, int(threshold)))

@@ -192,9 +192,6 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
 
 def _run_depth(out, o, overwrite):
     from cider_pipeline import depth
-    from cider_pipeline.utils import fix_mmap_threshold
-
-    fix_mmap_threshold()  # a steady peak memory (glibc; see its docstring)
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],

@@ -1,6 +1,5 @@
-"""Atomic writes: the target appears whole or not at all, with ordinary permissions; the mmap threshold."""
+"""Atomic writes: the target appears whole or not at all, with ordinary permissions."""
 import os
-from pathlib import Path
 
 import pytest
 
@@ -48,39 +47,3 @@ def test_match_by_name_pairs_exact_then_by_key_one_to_one():
     # keys are tried in turn: file name before stem
     name = (lambda s: Path(s).name, lambda s: Path(s).name)
     assert match_by_name(["d/a.png", "d/a.jpg"], ["a.jpg", "a.tif"], [name, (stem, stem)]) == {"d/a.jpg": "a.jpg", "d/a.png": "a.tif"}
-
-
-PROBE = """
-import sys
-import numpy as np
-from cider_pipeline.utils import fix_mmap_threshold
-fixed = fix_mmap_threshold() if sys.argv[1] == "1" else False
-def rss():
-    return int(open("/proc/self/statm").read().split()[1]) * 4096
-a = np.ones(8 << 20, np.uint8); del a  # glibc's dynamic rule: the threshold rises above 8 MiB
-blocks, keep = [], []
-for _ in range(8):  # small live blocks between them: the heap's top cannot be trimmed
-    blocks.append(np.ones(8 << 20, np.uint8)); keep.append(np.ones(1000))
-before = rss(); del blocks
-print(fixed, (before - rss()) / 2 ** 20)
-"""
-
-
-@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs Linux's /proc")
-def test_fixed_mmap_threshold_returns_freed_blocks_to_the_system(tmp_path):
-    import subprocess
-    import sys
-
-    probe = tmp_path / "probe.py"
-    probe.write_text(PROBE)
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    out = {}
-    for arg in ("0", "1"):
-        r = subprocess.run([sys.executable, str(probe), arg], capture_output=True, text=True, env=env)
-        assert r.returncode == 0, r.stderr
-        fixed, freed = r.stdout.split()
-        out[arg] = (fixed == "True", float(freed))
-    if not out["1"][0]:
-        pytest.skip("not glibc: mallopt unavailable")
-    # 64 MiB freed: with the threshold fixed it leaves the process, with glibc's default it stays
-    assert out["1"][1] > 60 and out["0"][1] < 8, out

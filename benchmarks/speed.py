@@ -131,7 +131,8 @@ def child(args) -> dict:
     res = {"model": args.model, "size": args.size, "num_depths": args.num_depths, "views": args.views,
            "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-           "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab}
+           "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
+           "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_")}
     res["forward_rss"] = res["peak_rss"] - base_rss
     if dev.type == "cuda":
         res["peak_gpu"] = torch.cuda.max_memory_allocated()
@@ -169,6 +170,8 @@ def run_child(model, size, D, args) -> dict:
     if args.depth_slab is not None:
         cmd += ["--depth-slab", str(args.depth_slab)]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    if args.fixed_mmap:  # glibc: blocks above 1 MiB always mapped on their own (a steady peak)
+        env["MALLOC_MMAP_THRESHOLD_"] = str(1 << 20)
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if p.returncode != 0:
         tail = (p.stderr or "").strip().splitlines()[-3:]
@@ -368,6 +371,9 @@ def main(argv=None) -> None:
     a.add_argument("--depth-slab", type=int, default=None,
                    help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
                         "the network's default_depth_slab)")
+    a.add_argument("--fixed-mmap", action="store_true",
+                   help="run the children with MALLOC_MMAP_THRESHOLD_=1048576 (glibc's threshold fixed at 1 MiB: "
+                        "the same peak in every run; docs/BENCHMARKS.md)")
     a.add_argument("--out", default=None, help="JSON output path")
     c = sub.add_parser("_child")
     c.add_argument("--model")

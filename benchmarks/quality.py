@@ -63,8 +63,8 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         adapted = None
         if m.startswith("cider-adapt"):
             t = time.time()
-            adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False, ema=args.adapt_ema,
-                                 sparse_weight=0.0 if m == "cider-adapt-photo" else None)
+            adapted = adapt.main(ws, args.adapt_preset, checkpoint=args.checkpoint, progress=False,
+                                 ema=args.adapt_ema, sparse_weight=0.0 if m == "cider-adapt-photo" else None)
             adapted["wall_seconds"] = time.time() - t
         t = time.time()
         ck = None if adapted is not None and not adapted["kept_original"] else args.checkpoint

@@ -157,6 +157,22 @@ def test_adapt_skips_when_done_and_reruns_when_settings_change(scene_ws):
     assert not r4.get("skipped") and ws.read_record(root, "adapt")["settings"]["ema"] == 0.5
 
 
+def _interrupt_in_iteration_5(monkeypatch):
+    """Make adapt's crop sampling raise KeyboardInterrupt in iteration 5 (2 validation crops come
+    first, then one crop per iteration); returns the original ``AdaptData.sample``."""
+    calls = {"n": 0}
+    orig = adapt.AdaptData.sample
+
+    def flaky(self, i, rng):
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise KeyboardInterrupt
+        return orig(self, i, rng)
+
+    monkeypatch.setattr(adapt.AdaptData, "sample", flaky)
+    return orig
+
+
 def test_interrupted_adapt_resumes_to_the_same_weights(scene_ws, tmp_path, monkeypatch):
     root, scene = scene_ws
     other = write_scene_mvsnet(scene, tmp_path / "ws2")
@@ -164,16 +180,7 @@ def test_interrupted_adapt_resumes_to_the_same_weights(scene_ws, tmp_path, monke
     conf = dict(adapt.confs["fast"], val_every=2, patience=100)
     monkeypatch.setitem(adapt.confs, "fast", conf)
     ref = adapt.main(other, "fast", **kw)  # uninterrupted
-    calls = {"n": 0}
-    orig = adapt.AdaptData.sample
-
-    def flaky(self, i, rng):
-        calls["n"] += 1
-        if calls["n"] == 7:  # 2 validation crops, then one per iteration: stop in iteration 5
-            raise KeyboardInterrupt
-        return orig(self, i, rng)
-
-    monkeypatch.setattr(adapt.AdaptData, "sample", flaky)
+    orig = _interrupt_in_iteration_5(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         adapt.main(root, "fast", **kw)
     assert (root / "adapt" / "state.pt").exists()
@@ -208,16 +215,7 @@ def test_ema_holds_the_moving_average_of_the_steps_and_resumes(scene_ws, monkeyp
     # every validation better than the last: the weights of the final one are written
     scores = iter([{"photometric": 0.5 - 0.1 * k, "keypoint_rel_error": None} for k in range(5)])
     monkeypatch.setattr(adapt, "validate", lambda *a, **k: next(scores))
-    calls = {"n": 0}
-    orig = adapt.AdaptData.sample
-
-    def flaky(self, i, rng):
-        calls["n"] += 1
-        if calls["n"] == 7:  # 2 validation crops, then one per iteration: stop in iteration 5
-            raise KeyboardInterrupt
-        return orig(self, i, rng)
-
-    monkeypatch.setattr(adapt.AdaptData, "sample", flaky)
+    orig = _interrupt_in_iteration_5(monkeypatch)
     kw = _quick(iterations=6, lr=1e-3, ema=0.5)
     with pytest.raises(KeyboardInterrupt):
         adapt.main(root, "fast", **kw)

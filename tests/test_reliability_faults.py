@@ -115,7 +115,6 @@ def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, c
     differing = sorted(k for k in after if after[k] != expected[k] and not k.startswith("records/"))
     for k in differing:
         assert finished.get(k) == after[k], f"{k} differs from the uninterrupted run's and was written on resume"
-    for k in differing:
         if k.endswith(".pfm"):
             got, want = read_pfm(ws / k), read_pfm(ref_ws / k)
             assert np.mean(np.isclose(got, want, rtol=1e-3, atol=1e-3)) > 0.99, k

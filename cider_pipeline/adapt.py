@@ -56,6 +56,7 @@ import torch
 from . import workspace as ws
 from .io import mvsnet
 from .io.images import read_image
+from .model.ema import update_ema
 from .utils import CiderError, file_fingerprint, settings_hash
 
 logger = logging.getLogger("cider")
@@ -449,9 +450,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
         loss.backward()
         opt.step()
         if shadow is not None:
-            with torch.no_grad():
-                for a, p_ in zip(shadow.parameters(), model.parameters()):
-                    a.mul_(c["ema"]).add_(p_, alpha=1 - c["ema"])
+            update_ema(shadow, model, c["ema"])  # parameters only: batch norm is frozen
         it += 1
         bar.update(1)
         lv = float(loss.detach())

@@ -437,9 +437,13 @@ def _reconstruct(ctx, photos, out, overwrite, o):
               help="A workspace of real photos (from `cider sfm`) held out from training: best.pt is the "
                    "checkpoint whose depth agrees best (share within 1 %) with its SfM keypoints, instead of "
                    "the best on the synthetic validation; repeatable.")
+@click.option("--ema", type=float, default=0.0, show_default=True,
+              help="Validate and write an exponential moving average of the weights with this decay "
+                   "(e.g. 0.999; 0 = off: the last step's weights).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--export", "export_path", type=click.Path(), default=None,
-              help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration) to this checkpoint.")
+              help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration; their moving "
+                   "average if the run has --ema) to this checkpoint.")
 @handle_errors
 def train(run_dir, preset, export_path, **o):
     """Train the network into RUN_DIR (checkpoints last.pt and best.pt, log.jsonl)."""

@@ -121,13 +121,14 @@ def evaluate(model, loader, num_depths: int, device) -> dict:
     return {k: v / max(n, 1) for k, v in acc.items()} | {"samples": n}
 
 
-def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: dict) -> None:
+def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: dict, shadow=None) -> None:
     state = {
         "format": "cider-train-state", "iteration": it, "best_val": best,
         "config": config.to_dict(), "settings": json.loads(json.dumps(c)),
         "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
         "torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(np.random.get_state()[1].tolist()),
         "python_rng": json.dumps(random.getstate()[1]),
+        **({"ema_model": shadow.state_dict()} if shadow is not None else {}),
     }
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
@@ -164,7 +165,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          num_scenes: int | None = None, variant: str = "cider", seed: int = 0,
          resume: bool = False, init_checkpoint=None, device: str = "auto", progress: bool = True,
          max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
-         self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None) -> dict:
+         self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None,
+         ema: float = 0.0) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
@@ -178,6 +180,10 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     validation, the share of their keypoints (2 crops per view, D = :data:`REAL_VAL_NUM_DEPTHS`)
     whose predicted depth is within 1 % (:func:`cider_pipeline.adapt.validate`).  The synthetic
     validation was a poor guide to real photos (docs/TRAINING.md).
+
+    ``ema`` (0 = off): validate, and write to ``best.pt``, an exponential moving average of the
+    weights (and of batch norm's running statistics), ``a <- ema * a + (1 - ema) * w`` after each
+    step, instead of the last step's weights; kept in ``last.pt`` for ``--resume``.
     """
     from tqdm import tqdm
 
@@ -195,6 +201,10 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         if v is not None:
             c[k] = v
     c["variant"], c["seed"], c["data"] = variant, seed, data
+    if not 0 <= ema < 1:
+        raise CiderError(f"--ema must be in [0, 1), got {ema}")
+    if ema:
+        c["ema"] = float(ema)
     if self_supervised:
         c["self_supervised"] = [str(p) for p in self_supervised]
         c["self_every"], c["self_weight"] = int(self_every), float(self_weight)
@@ -242,13 +252,14 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
             real_samples.append((str(p), rc, d.validation_samples(sorted(d.usable), 2, seed)))
 
     def validation() -> tuple[dict, float]:
-        """The synthetic validation, the real one, and the score that picks best.pt."""
-        v = evaluate(model, val_loader, c["num_depths"], dev) if val_loader is not None else {}
+        """The synthetic validation, the real one, and the score that picks best.pt (of the
+        judged weights: the moving average with ``ema``, else the last step's)."""
+        v = evaluate(judged, val_loader, c["num_depths"], dev) if val_loader is not None else {}
         if not real_samples:
             return {"val": v}, v.get("within_1", float("-inf"))
         from ..adapt import validate
 
-        rv = {p: validate(model, smp, rc, dev) for p, rc, smp in real_samples}
+        rv = {p: validate(judged, smp, rc, dev) for p, rc, smp in real_samples}
         n = sum(r["keypoints"] for r in rv.values())
         score = sum(r["keypoint_within_1"] * r["keypoints"] for r in rv.values() if r["keypoints"]) / max(n, 1)
         return {"val": v, "real_val": rv, "real_val_within_1": score}, score
@@ -260,6 +271,14 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         model.load_state_dict(init.state_dict())
     model = model.to(dev)
     opt = _make_optimizer(c["optimizer"], model.parameters(), c["lr"])
+    shadow = None
+    if ema:
+        import copy
+
+        from ..model.ema import update_ema
+
+        shadow = copy.deepcopy(model)
+    judged = model if shadow is None else shadow  # the weights that are validated and written
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c["lr_decay_every"], gamma=c["lr_decay"])
     it, best = 0, float("-inf")
     last = run / "last.pt"
@@ -274,6 +293,10 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         if state["settings"].get("real_val") != c.get("real_val"):
             best = float("-inf")  # best.pt is now chosen by another yardstick: start its comparison afresh
             logger.info("resuming with other --real-val workspaces: best.pt is chosen afresh")
+        if shadow is not None and "ema_model" in state:
+            shadow.load_state_dict(state["ema_model"])
+        elif shadow is not None:
+            shadow.load_state_dict(state["model"])  # the run had no average: it starts here
         torch.set_rng_state(state["torch_rng"])
         np.random.seed((seed + it) % (2 ** 32))
         random.seed(seed + it)
@@ -290,7 +313,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     model.train()
     bar = tqdm(total=c["iterations"], initial=it, desc="train", unit="it", disable=not progress)
     stop = False
-    ema = None
+    loss_avg = None
     while it < c["iterations"] and not stop:
         for b in loader:
             D = random.choice(c["depth_choices"]) if c.get("depth_choices") else c["num_depths"]
@@ -312,42 +335,44 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
             loss.backward()
             opt.step()
             sched.step()
+            if shadow is not None:
+                update_ema(shadow, model, ema, buffers=True)  # training moves batch norm's statistics
             it += 1
             bar.update(1)
             lv = float(loss.detach())
-            ema = lv if ema is None else 0.95 * ema + 0.05 * lv
+            loss_avg = lv if loss_avg is None else 0.95 * loss_avg + 0.05 * lv
             if it % c["log_every"] == 0:
                 m = depth_metrics(out["depth"].detach().cpu(), gt.cpu(), mask.cpu())
-                rec = {"iter": it, "loss": lv, "loss_ema": ema, "lr": sched.get_last_lr()[0],
+                rec = {"iter": it, "loss": lv, "loss_ema": loss_avg, "lr": sched.get_last_lr()[0],
                        "within_1": m["within_1"], "abs_rel_median": m["rel_median"],
                        "elapsed_s": time.time() - t_start}
                 if ss_terms is not None:
                     rec["self_supervised"] = ss_terms
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
-                bar.set_postfix(loss=f"{ema:.4f}", w1=f"{m['within_1']:.2f}")
+                bar.set_postfix(loss=f"{loss_avg:.4f}", w1=f"{m['within_1']:.2f}")
             if (val_loader is not None or real_samples) and it % c["val_every"] == 0:
                 rec, score = validation()
                 log.write(json.dumps({"iter": it, **rec}) + "\n")
                 log.flush()
                 if score > best:
                     best = score
-                    save_checkpoint(run / "best.pt", model, config,
+                    save_checkpoint(run / "best.pt", judged, config,
                                     {"iteration": it, **rec, "settings": json.loads(json.dumps(c))})
             if it % c["save_every"] == 0:
-                _save_state(last, model, config, opt, sched, it, best, c)
+                _save_state(last, model, config, opt, sched, it, best, c, shadow)
             if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
                 stop = True
             if it >= c["iterations"] or stop:
                 break
     bar.close()
-    _save_state(last, model, config, opt, sched, it, best, c)
+    _save_state(last, model, config, opt, sched, it, best, c, shadow)
     final, score = validation() if (val_loader is not None or real_samples) else ({}, float("-inf"))
     if final:
         log.write(json.dumps({"iter": it, **final}) + "\n")
     if not final or score > best or not (run / "best.pt").exists():
         best = score if final else best
-        save_checkpoint(run / "best.pt", model, config,
+        save_checkpoint(run / "best.pt", judged, config,
                         {"iteration": it, **final, "settings": json.loads(json.dumps(c))})
     final = final.get("val", {})
     log.close()
@@ -356,7 +381,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
 
 
 def export_last(run_dir, output) -> dict:
-    """Write the weights of ``RUN/last.pt`` (the latest iteration) as a cider checkpoint."""
+    """Write the weights of ``RUN/last.pt`` (the latest iteration; their moving average when the
+    run has one, ``--ema``) as a cider checkpoint."""
     from ..model import CIDER, ModelConfig
     from ..model.checkpoint import save_checkpoint
 
@@ -368,8 +394,8 @@ def export_last(run_dir, output) -> dict:
         raise CiderError(f"{last}: not a training state file")
     config = ModelConfig.from_dict(state["config"])
     model = CIDER(config)
-    model.load_state_dict(state["model"])
+    model.load_state_dict(state.get("ema_model", state["model"]))
     extra = {"iteration": int(state["iteration"]), "settings": json.loads(json.dumps(state["settings"])),
-             "exported_from": str(last)}
+             "exported_from": str(last), "ema": "ema_model" in state}
     save_checkpoint(output, model, config, extra)
     return extra

@@ -159,3 +159,59 @@ def test_self_supervised_batches_leave_batch_norm_statistics_alone(tmp_path):
         if "running" in k:
             assert torch.equal(v, before[k]), k
     assert model.feature.layers[0][0].weight.grad is not None  # and it still trains the weights
+
+
+def test_ema_averages_weights_and_statistics_over_the_steps_and_resumes(tmp_path, monkeypatch):
+    # ema = d: a_k = d a_(k-1) + (1 - d) s_k over the network's state s_k after each step (weights
+    # after the step, batch norm's running statistics after that step's forward), a_0 the start;
+    # integer buffers are copied; the average survives --resume and is what --export writes
+    import pytest
+
+    import cider_pipeline.model as model_pkg
+    from cider_pipeline.utils import CiderError
+
+    nets, states = [], []
+
+    class Recorded(model_pkg.CIDER):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            nets.append(self)
+            self.start = {n: t.detach().clone() for n, t in self.state_dict().items()}
+
+    class Recording(torch.optim.Adam):
+        def step(self, *a, **k):
+            out = super().step(*a, **k)
+            states.append({n: t.detach().clone() for n, t in nets[-1].state_dict().items()})
+            return out
+
+    monkeypatch.setattr(model_pkg, "CIDER", Recorded)
+    monkeypatch.setattr(torch.optim, "Adam", Recording)
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=2, num_scenes=1, ema=0.5, progress=False)
+    loop.main(run, "tiny", iterations=4, num_scenes=1, ema=0.5, resume=True, progress=False)
+    assert len(states) == 4
+    avg = dict(nets[0].start)
+    for s in states:
+        avg = {n: (0.5 * a + 0.5 * s[n]) if a.is_floating_point() else s[n] for n, a in avg.items()}
+    st = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert st["settings"]["ema"] == 0.5
+    for n, a in avg.items():
+        assert torch.allclose(st["ema_model"][n], a, atol=1e-6), n
+        assert torch.equal(st["model"][n], states[-1][n]), n
+    moved = [n for n in avg if "running_mean" in n and not torch.allclose(st["ema_model"][n], st["model"][n])]
+    assert moved  # the statistics are averaged too, not copied
+    e = loop.export_last(run, tmp_path / "ema.pt")
+    assert e["ema"]
+    exported = load_checkpoint(tmp_path / "ema.pt")[0].state_dict()
+    for n, a in avg.items():
+        assert torch.allclose(exported[n], a, atol=1e-6), n
+    with pytest.raises(CiderError, match="--ema"):
+        loop.main(tmp_path / "bad", "tiny", iterations=1, num_scenes=1, ema=1.0, progress=False)
+
+
+def test_without_ema_nothing_changes_in_the_state(tmp_path):
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=1, num_scenes=1, progress=False)
+    st = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert "ema_model" not in st and "ema" not in st["settings"]
+    assert not loop.export_last(run, tmp_path / "w.pt")["ema"]

@@ -113,6 +113,9 @@ def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, c
     after = snapshot(ws)
     assert set(after) == set(expected) and temporary_files(ws) == []
     differing = sorted(k for k in after if after[k] != expected[k] and not k.startswith("records/"))
+    for k in (k for k in after if k.startswith("records/") and after[k] != expected[k]):
+        # the records say the same (which views are done, under which settings) in another order
+        assert json.loads((ws / k).read_text()) == json.loads((ref_ws / k).read_text()), k
     for k in differing:
         assert finished.get(k) == after[k], f"{k} differs from the uninterrupted run's and was written on resume"
         if k.endswith(".pfm"):

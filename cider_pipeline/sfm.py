@@ -44,7 +44,7 @@ from .geometry import Camera
 from .io import colmap as colmap_io
 from .io import mvsnet
 from .io.images import IMAGE_EXTENSIONS, is_image_name, read_image
-from .utils import CiderError, file_fingerprint, settings_hash
+from .utils import CiderError, file_fingerprint, import_pycolmap, settings_hash
 from .views import depth_range, view_depths, view_selection
 from .workspace import CAMS, IMAGES, NAMES, PAIR, SFM, SPARSE, read_record, record_path, write_record
 
@@ -239,7 +239,7 @@ def check_single_camera(image_dir, names) -> None:
 @contextlib.contextmanager
 def colmap_log(verbose: bool):
     """Hide COLMAP's INFO and WARNING log (glog) unless ``verbose``; errors still show."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     old = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if verbose else 2
@@ -401,7 +401,7 @@ def _extract(database: Path, image_dir: Path, names: list[str], cfg: dict, camer
              single_camera: bool, num_threads: int, camera_mode=None) -> None:
     """SIFT features of ``names`` into ``database``; ``camera_mode`` (a pycolmap.CameraMode)
     overrides the one ``single_camera`` picks."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
@@ -420,7 +420,7 @@ def _extract(database: Path, image_dir: Path, names: list[str], cfg: dict, camer
 def _match(database: Path, cfg: dict, num_threads: int, spatial_pairing=None) -> None:
     """Match the features of ``database`` (``spatial_pairing``: pycolmap.SpatialPairingOptions
     for the spatial matcher, default COLMAP's)."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = int(num_threads)
@@ -449,7 +449,7 @@ def _match(database: Path, cfg: dict, num_threads: int, spatial_pairing=None) ->
 
 def _map(database: Path, image_dir: Path, models_dir: Path, mapper: str, cfg: dict,
          num_threads: int, num_images: int, progress: bool) -> dict:
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     models_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
@@ -487,7 +487,7 @@ def _map(database: Path, image_dir: Path, models_dir: Path, mapper: str, cfg: di
 
 def _undistort(model_dir: Path, image_dir: Path, dest: Path, num_threads: int):
     """Undistort a model to PINHOLE into ``dest`` (COLMAP layout); returns its SparseModel and paths."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     try:
         pycolmap.undistort_images(str(dest), str(model_dir), str(image_dir), output_type="COLMAP",
@@ -641,7 +641,7 @@ def _prepare_database(database: Path, image_dir: Path, known: dict[str, Camera],
     COLMAP read every image at its camera's size, and optionally write the camera centres as
     Cartesian pose priors (for the spatial matcher).  Returns ``({name: database Image},
     images COLMAP could not read)``."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     db = pycolmap.Database.open(database)
     try:
@@ -675,7 +675,7 @@ def _prepare_database(database: Path, image_dir: Path, known: dict[str, Camera],
 def _known_reconstruction(known: dict[str, Camera], db_images: dict):
     """A pycolmap.Reconstruction of the known cameras with the database's ids (one camera, rig
     and frame per image, as CameraMode.PER_IMAGE makes them), every frame posed."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     rec = pycolmap.Reconstruction()
     for name, im in sorted(db_images.items()):
@@ -706,7 +706,7 @@ def triangulate_known(run_dir: Path, image_dir: Path, known: dict[str, Camera], 
     from ``colmap_dir`` (default ``image_dir``; see :func:`prepare_photos`), messages name
     those of ``image_dir``.
     """
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     colmap_dir = Path(image_dir if colmap_dir is None else colmap_dir)
 
@@ -845,7 +845,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     a camera and ``unregistered`` lists those without one.
     Raises CiderError for bad input (missing folder, too few images, failed reconstruction).
     """
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     t_start = time.perf_counter()
     times: dict[str, float] = {}

@@ -114,3 +114,29 @@ def match_by_name(names, targets, keys, on_ambiguous=None) -> dict[str, str]:
             elif ts and on_ambiguous is not None:
                 on_ambiguous(ns, ts)
     return out
+
+
+def import_pycolmap():
+    """``pycolmap``, imported without letting it take over SIGTERM.
+
+    pycolmap's glog installs a failure-signal handler at import, which on SIGTERM prints a C
+    stack trace and kills the process at once: no temporary files removed, no lock released,
+    none of the CLI's "interrupted; finished work is kept" (the CLI's own handler, installed
+    earlier, is silently replaced).  The Python-level handlers of SIGTERM and SIGINT are set
+    again after the first import (from the main thread; elsewhere signals cannot be set).
+    """
+    import signal
+    import sys
+    import threading
+
+    if "pycolmap" in sys.modules:
+        return sys.modules["pycolmap"]
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    import pycolmap
+
+    for sig, handler in saved.items():
+        if handler is not None:
+            signal.signal(sig, handler)
+    return pycolmap

@@ -235,16 +235,21 @@ def test_cli_sfm_and_reconstruct_lock_out(tmp_path):
     assert sorted(os.listdir(out)) == []
 
 
-def test_sigterm_exits_130_and_cleans_up(tmp_path):
+@pytest.mark.parametrize("uses_pycolmap", [False, True])
+def test_sigterm_exits_130_and_cleans_up(tmp_path, uses_pycolmap):
+    # with pycolmap imported inside the run, as the stages import it: its glog would otherwise
+    # take SIGTERM over (a C stack trace, the process killed with its lock and temp file left)
     p = python(f"""
         import time
         from pathlib import Path
         from cli.main import handle_errors, install_sigterm_handler
         from cider_pipeline.lock import workspace_lock
-        from cider_pipeline.utils import atomic_path
+        from cider_pipeline.utils import atomic_path, import_pycolmap
 
         @handle_errors
         def run():
+            if {uses_pycolmap!r}:
+                import_pycolmap()
             with workspace_lock({str(tmp_path)!r}):
                 with atomic_path(Path({str(tmp_path)!r}) / "result.txt") as tmp:
                     tmp.write_text("half")

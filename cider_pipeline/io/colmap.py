@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import Camera, camera_from_colmap
-from ..utils import CiderError, atomic_path
+from ..utils import CiderError, atomic_path, import_pycolmap
 
 # Models whose cameras are plain pinholes: read as they are.  Any other model must be
 # undistorted first (``pycolmap.undistort_images``), see :func:`needs_undistortion`.
@@ -67,7 +67,7 @@ def check_model_dir(path) -> Path:
 
 def load_reconstruction(path):
     """A ``pycolmap.Reconstruction`` from a model folder, or CiderError naming the folder."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     path = check_model_dir(path)
     try:
@@ -131,7 +131,7 @@ def build_reconstruction(cameras: list[Camera], points: np.ndarray, visibility: 
     ``observations`` the 2D points are the projections of the visible 3D points.  COLMAP's
     PINHOLE has no skew: a skew up to ``skew_tol * fx`` is dropped, a larger one is an error.
     """
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     rec = pycolmap.Reconstruction()

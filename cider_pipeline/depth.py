@@ -1,7 +1,8 @@
 """The depth stage: a depth and a confidence map for every view of a workspace.
 
 For each reference view the network (or the plane-sweep baseline) sees the view and its best
-``num_views - 1`` sources from ``pair.txt``, resized so that the longer side is at most
+``num_views - 1`` sources from ``pair.txt`` (those scoring at least ``min_source_score`` times
+the best one, :func:`cider_pipeline.views.select_sources`), resized so that the longer side is at most
 ``max_size`` and padded (right and bottom, which leaves K unchanged) to a multiple of 32.
 The depth map comes out at 1/4 of that resolution; it is cropped to the image (padding
 removed) and written with the camera of its own resolution (see
@@ -26,15 +27,18 @@ from .io import mvsnet
 from .io.images import read_image, write_image
 from .io.pfm import write_pfm
 from .utils import CiderError, file_fingerprint, settings_hash
+from .views import select_sources
 
 logger = logging.getLogger("cider")
 
 PACKAGED_CHECKPOINT = Path(__file__).parent / "weights" / "cider.pt"
 
+# min_source_score: sources scoring below this fraction of the view's best are not used
+# (:func:`cider_pipeline.views.select_sources`)
 confs = {
-    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3},
-    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5},
-    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7},
+    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": 0.05},
+    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": 0.05},
+    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": 0.05},
 }
 
 METHODS = ("cider", "planesweep")
@@ -323,7 +327,7 @@ def _deterministic(fn):
 @_deterministic
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
-         device: str = "auto", overwrite: bool = False, progress: bool = True,
+         min_source_score: float | None = None, device: str = "auto", overwrite: bool = False, progress: bool = True,
          views_subset: list[int] | None = None, use_adapted: bool = True, max_memory=None) -> dict:
     """Compute depth maps for every view of ``workspace_dir``; returns a summary dict.
 
@@ -345,9 +349,13 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     c = dict(confs[conf])
     if method == "cider" and conf in NETWORK_NUM_DEPTHS:
         c["num_depths"] = NETWORK_NUM_DEPTHS[conf]
-    for k, v in (("max_size", max_size), ("num_depths", num_depths), ("num_views", num_views)):
+    for k, v in (("max_size", max_size), ("num_depths", num_depths), ("num_views", num_views),
+                 ("min_source_score", min_source_score)):
         if v is not None:
             c[k] = v
+    c["min_source_score"] = float(c["min_source_score"])
+    if not 0 <= c["min_source_score"] <= 1:
+        raise CiderError("--min-source-score must be between 0 and 1")
     if c["num_views"] < 2:
         raise CiderError("--num-views must be at least 2 (the reference and one source)")
     if c["num_depths"] < 2:
@@ -389,7 +397,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     for v in views:
         if views_subset is not None and v.index not in views_subset:
             continue
-        srcs = [s for s, _ in v.sources][: c["num_views"] - 1]
+        srcs = select_sources(v.sources, c["num_views"] - 1, c["min_source_score"])
         if not srcs:
             no_sources.append(v.index)
             continue

@@ -9,7 +9,8 @@ over the 3D points both see,
 with ``theta_p`` the triangulation angle at point p between the two camera centres (degrees).
 With theta0 = 5, sigma1 = 1 and sigma2 = 10 a pair that sees its points under about 5 degrees
 scores best; smaller baselines fall off fast (poor depth), larger ones slowly (occlusions,
-appearance change).  Unlike MVSNet, only sources with a positive score are kept.
+appearance change).  Unlike MVSNet, only sources with a positive score are kept, and a depth map
+uses only those scoring at least :data:`MIN_RELATIVE_SCORE` of its best (:func:`select_sources`).
 
 Depth range (also after ``colmap2mvsnet.py``): the 1st and 99th percentiles of the depths of
 the points a view sees, relaxed to ``[0.75 * p1, 1.25 * p99]``.  Points at or behind the camera
@@ -25,6 +26,11 @@ THETA0 = 5.0
 SIGMA1 = 1.0
 SIGMA2 = 10.0
 NUM_SOURCES = 10
+#: A source whose score is below this fraction of the view's best source's score is not used
+#: for the view's depth map: such scores come from a handful of points far out in the Gaussian's
+#: tails (a pair that shares almost nothing at a useful angle), and averaging its correlation
+#: into the cost volume only dilutes that of the good sources (docs/BENCHMARKS.md, "Sources").
+MIN_RELATIVE_SCORE = 0.05
 
 DEPTH_PERCENTILES = (1.0, 99.0)
 DEPTH_MARGINS = (0.75, 1.25)
@@ -95,6 +101,19 @@ def view_selection(cameras: list[Camera], points: np.ndarray, visibility: list[n
         srcs = [(int(j), float(row[j])) for j in order if j != i and row[j] > 0]
         out.append(srcs if num_sources is None else srcs[:num_sources])
     return out
+
+
+def select_sources(sources, num_sources: int, min_relative_score: float = MIN_RELATIVE_SCORE) -> list[int]:
+    """The sources a view's depth map uses: of its ``[(src, score), ...]`` (best first, as in
+    ``pair.txt``), the first ``num_sources`` whose score is at least ``min_relative_score``
+    times the best score (all of them when the best score is not positive, as in a pair file
+    without real scores)."""
+    sources = list(sources)
+    if not sources or num_sources < 1:
+        return []
+    best = max(float(sc) for _, sc in sources)
+    floor = min_relative_score * best if best > 0 else -np.inf
+    return [int(s) for s, sc in sources if float(sc) >= floor][:num_sources]
 
 
 def depth_range(depths, percentiles: tuple[float, float] = DEPTH_PERCENTILES,

@@ -144,6 +144,9 @@ def depth_options(f):
         click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: 96 for the network, 192 for the plane sweep)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
+        click.option("--min-source-score", type=float, default=None,
+                     help="Leave out sources whose view-selection score is below this fraction of the "
+                          "view's best source's (default 0.05; 0 = the best N-1, as MVSNet)."),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
         click.option("--no-adapted", is_flag=True,
@@ -195,7 +198,7 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"),
+                      min_source_score=o["min_source_score"], device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"),
                       max_memory=o.get("max_memory"))
 
 

@@ -186,3 +186,29 @@ def test_depth_writes_colour_maps_that_fuse_uses(tiny_workspace, caplog):
     write_image(cpath, np.zeros((cam.height + 1, cam.width, 3), np.uint8))                # another size
     np.testing.assert_array_equal(fuse.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
     assert "is not the depth map's" in caplog.text
+
+
+def test_depth_leaves_out_sources_far_below_the_best(tiny_workspace, monkeypatch):
+    # pair.txt's third source of view 0 scores 1 % of its best: N = 4 uses two sources, and
+    # --min-source-score 0 brings the third back (and makes the view's result out of date)
+    from cider_pipeline import planesweep
+
+    pairs = mvsnet.read_pair(tiny_workspace / "pair.txt")
+    pairs[0] = [(1, 50.0), (5, 40.0), (2, 0.5), (3, 0.01)]
+    mvsnet.write_pair(tiny_workspace / "pair.txt", [pairs[i] for i in range(len(pairs))])
+    seen = {}
+    orig = depth.prepare_input
+
+    def recording(views, ref, sources, *a, **k):
+        seen[ref] = list(sources)
+        return orig(views, ref, sources, *a, **k)
+
+    monkeypatch.setattr(depth, "prepare_input", recording)
+    kw = dict(method="planesweep", max_size=64, num_depths=8, num_views=4, views_subset=[0], progress=False)
+    depth.main(tiny_workspace, **kw)
+    assert seen[0] == [1, 5]
+    seen.clear()
+    r = depth.main(tiny_workspace, min_source_score=0.0, **kw)
+    assert seen[0] == [1, 5, 2] and r["computed"] == 1
+    with pytest.raises(Exception, match="--min-source-score"):
+        depth.main(tiny_workspace, min_source_score=1.5, **kw)

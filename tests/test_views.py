@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cider_pipeline.geometry import Camera, look_at
-from cider_pipeline.views import depth_range, pair_scores, view_depths, view_selection
+from cider_pipeline.views import depth_range, pair_scores, select_sources, view_depths, view_selection
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
@@ -125,3 +125,15 @@ def test_view_depths_are_z_in_the_camera():
     cam = cam_at_angle(0, radius=2.0)  # at (0, 0, -2) looking along +z
     pts = np.array([[0, 0, 0], [0.1, 0.2, 1.0], [0, 0, -3.0]])
     np.testing.assert_allclose(view_depths(cam, pts, [0, 1, 2]), [2.0, 3.0, -1.0], atol=1e-12)
+
+
+def test_select_sources_drops_sources_far_below_the_best():
+    # a ring view's two neighbours, then views that share only tail-end points (temple-like)
+    srcs = [(3, 80.0), (1, 70.0), (2, 4.0), (5, 0.02), (6, 0.001)]
+    assert select_sources(srcs, 4) == [3, 1, 2]                         # 4.0 >= 0.05 * 80
+    assert select_sources(srcs, 4, min_relative_score=0.06) == [3, 1]   # 4.0 < 0.06 * 80
+    assert select_sources(srcs, 1) == [3]
+    assert select_sources(srcs, 4, min_relative_score=0.0) == [3, 1, 2, 5]  # MVSNet: the best N-1
+    # a pair file without real scores keeps its order and count
+    assert select_sources([(2, 0.0), (1, 0.0), (4, 0.0)], 2) == [2, 1]
+    assert select_sources([], 4) == [] and select_sources(srcs, 0) == []

@@ -58,6 +58,7 @@ from .io.images import read_image
 from .io.pfm import read_pfm
 from .io.ply import write_ply
 from .utils import CiderError, file_fingerprint
+from .views import select_sources
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +74,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 10,
+        "min_source_score": 0.05,
         "dedup": True,
     },
     # Fewer source views checked per reference: about half the time of 'default'.
@@ -82,6 +84,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 5,
+        "min_source_score": 0.05,
         "dedup": True,
     },
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
@@ -91,6 +94,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 10,
+        "min_source_score": 0.05,
         "dedup": True,
     },
 }
@@ -455,6 +459,9 @@ def _settings(conf: str, overrides: dict) -> dict:
     settings["max_reproj_error"] = float(settings["max_reproj_error"])
     settings["min_views"] = int(settings["min_views"])
     settings["num_sources"] = int(settings["num_sources"])
+    settings["min_source_score"] = float(settings["min_source_score"])
+    if not 0 <= settings["min_source_score"] <= 1:
+        raise CiderError(f"min_source_score must be between 0 and 1, got {settings['min_source_score']}")
     settings["dedup"] = bool(settings["dedup"])
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
@@ -521,9 +528,13 @@ def _summary_from_record(record: dict) -> dict:
 
 def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
-         max_reproj_error: float | None = None, output=None, overwrite: bool = False,
-         progress: bool = True, masks=None) -> dict:
+         max_reproj_error: float | None = None, min_source_score: float | None = None, output=None,
+         overwrite: bool = False, progress: bool = True, masks=None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
+
+    Each view is checked against the sources ``cider depth`` gives it: those of ``pair.txt``
+    scoring at least ``min_source_score`` times the best one (:func:`~cider_pipeline.views.select_sources`),
+    up to ``num_sources``, among the views with depth maps.
 
     ``masks``: a folder of object masks (one image per view, see :func:`find_masks`; white =
     object): pixels outside a view's mask are neither fused nor used as evidence (COLMAP's
@@ -539,7 +550,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     root = Path(workspace_dir)
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
                                 "max_rel_depth_diff": max_rel_depth_diff,
-                                "max_reproj_error": max_reproj_error})
+                                "max_reproj_error": max_reproj_error, "min_source_score": min_source_score})
     output = root / ws.FUSED if output is None else Path(output)
     views = ws.load_views(root)
 
@@ -583,7 +594,10 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
         return depth, conf_map, cam, mask
 
-    sources = [[position[s] for s, _ in v.sources if s in position][:settings["num_sources"]] for v in present]
+    # the sources of pair.txt that `cider depth` would use (the same relative-score rule, up to
+    # num_sources of them), among the views with depth maps
+    sources = [[position[s] for s in select_sources(v.sources, len(v.sources), settings["min_source_score"])
+                if s in position][:settings["num_sources"]] for v in present]
     # per view and independent: in threads (decoding and numpy release the GIL).  The colours
     # are needed only when the fused points are summed, at the end: their decoding (the
     # longest part of loading) goes on in the pool while the views are fused

@@ -130,6 +130,11 @@ def sfm_options(f):
     return f
 
 
+MIN_SOURCE_SCORE_HELP = ("Leave out source views whose view-selection score is below this fraction of the "
+                         "view's best source's (default 0.05; 0 = pair.txt's best, as MVSNet); in "
+                         "`cider reconstruct`, for depth and fusion alike.")
+
+
 def depth_options(f):
     opts = [
         click.option("--depth-preset", type=click.Choice(["fast", "default", "high"]), default="default",
@@ -144,9 +149,7 @@ def depth_options(f):
         click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: 96 for the network, 192 for the plane sweep)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
-        click.option("--min-source-score", type=float, default=None,
-                     help="Leave out sources whose view-selection score is below this fraction of the "
-                          "view's best source's (default 0.05; 0 = the best N-1, as MVSNet)."),
+        click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
         click.option("--no-adapted", is_flag=True,
@@ -207,7 +210,7 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     output=output, overwrite=overwrite, masks=o.get("masks"))
+                     min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite, masks=o.get("masks"))
 
 
 def _report_sfm(s):
@@ -304,6 +307,7 @@ def depth(out, overwrite, **o):
 @cli.command()
 @click.argument("out", type=click.Path())
 @fuse_options
+@click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP)
 @click.option("--output", type=click.Path(), default=None, help="PLY path (default OUT/fused.ply).")
 @click.option("--overwrite", is_flag=True, help="Fuse again even when the PLY is up to date.")
 @handle_errors

@@ -512,3 +512,29 @@ def test_jpeg_colours_decoded_reduced_match_full_decoding(tmp_path):
         assert fuse.jpeg_reduction(png, image_cam, depth_cam) == 1
         assert np.array_equal(fuse.colors_of_view(png, image_cam, depth_cam),
                               fuse.colors_at_depth_resolution(rgb, image_cam, depth_cam))
+
+
+def test_main_checks_the_sources_depth_uses(tmp_path, monkeypatch):
+    # view 0's sources after the first two score 1-2 % of the best: fusion leaves them out, as
+    # `cider depth` does; min_source_score=0 brings them back (and the PLY is out of date)
+    root = tmp_path / "ws"
+    n = 8
+    make_workspace(root, n)
+    pairs = mvsnet.read_pair(root / "pair.txt")
+    pairs[0] = [(s, sc if k < 2 else 0.1 / k) for k, (s, sc) in enumerate(pairs[0])]
+    mvsnet.write_pair(root / "pair.txt", [pairs[i] for i in range(n)])
+    seen = []
+    orig = fuse.fuse_views
+
+    def recording(depths, confs, cameras, colors, sources, *a, **k):
+        seen.append([list(s) for s in sources])
+        return orig(depths, confs, cameras, colors, sources, *a, **k)
+
+    monkeypatch.setattr(fuse, "fuse_views", recording)
+    fuse.main(root, progress=False)
+    assert seen[-1][0] == [s for s, _ in pairs[0][:2]]
+    assert all(seen[-1][i] == [s for s, _ in pairs[i]] for i in range(1, n))  # scores 8..2 of 8: all kept
+    s = fuse.main(root, progress=False, min_source_score=0.0)
+    assert not s["skipped"] and seen[-1][0] == [s_ for s_, _ in pairs[0]]
+    with pytest.raises(CiderError, match="min_source_score"):
+        fuse.main(root, progress=False, min_source_score=-1)

@@ -43,10 +43,9 @@ confs = {
 
 METHODS = ("cider", "planesweep")
 
-#: Depth planes of the network where the preset's D is more than it was trained with: the
-#: packaged weights were trained with D <= 96 and score better at 96 than at 192, in half the
-#: time (docs/BENCHMARKS.md).  ``--num-depths`` overrides it.
-NETWORK_NUM_DEPTHS = {"default": 96}
+#: The network runs at the preset's D, as the plane sweep does (the paper's 192 by default).
+#: Until session 6 the default preset ran it at 96, from a test of an earlier checkpoint; the
+#: packaged weights score better at 192 (docs/BENCHMARKS.md, "Session 6"), in twice the time.
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -347,8 +346,6 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     if method not in METHODS:
         raise CiderError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
     c = dict(confs[conf])
-    if method == "cider" and conf in NETWORK_NUM_DEPTHS:
-        c["num_depths"] = NETWORK_NUM_DEPTHS[conf]
     for k, v in (("max_size", max_size), ("num_depths", num_depths), ("num_views", num_views),
                  ("min_source_score", min_source_score)):
         if v is not None:

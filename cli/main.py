@@ -146,7 +146,7 @@ def depth_options(f):
                           "wrote them, else the packaged checkpoint)."),
         click.option("--max-size", type=int, default=None,
                      help="Longest image side fed to the network (default: the preset's, 1600)."),
-        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: 96 for the network, 192 for the plane sweep)."),
+        click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: the preset's, 192; fast 96, high 256)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
         click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP),

@@ -34,7 +34,7 @@ from ..utils import CiderError, atomic_path
 
 logger = logging.getLogger("cider")
 
-REAL_VAL_NUM_DEPTHS = 96  # --real-val runs the network as `cider depth` does (NETWORK_NUM_DEPTHS)
+REAL_VAL_NUM_DEPTHS = 96  # --real-val's D: half of `cider depth`'s 192, for a validation in half the time
 
 confs = {
     "paper": {"num_views": 3, "num_depths": 192, "crop": (640, 512), "batch_size": 1,

@@ -23,6 +23,7 @@ from cider_pipeline.io import mvsnet
 from cider_pipeline.io.images import write_image
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.lock import LOCK_NAME
+from cider_pipeline.views import select_sources
 
 from conftest import noise_workspace, one_line_error, ring_cameras, run
 
@@ -346,7 +347,7 @@ def test_changed_image_recomputes_only_the_views_that_use_it(tiny_workspace):
     args = ["depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8, "--num-views", 3]
     assert run(*args)[0] == 0
     pairs = mvsnet.read_pair(ws / "pair.txt")
-    users = {i for i, srcs in pairs.items() if i == 2 or 2 in [s for s, _ in srcs[:2]]}
+    users = {i for i, srcs in pairs.items() if i == 2 or 2 in select_sources(srcs, 2)}  # as depth picks them
     assert 0 < len(users) < 6
     mtimes = {i: workspace.depth_paths(ws, i)["depth"].stat().st_mtime_ns for i in range(6)}
     name = (ws / "image_names.txt").read_text().split()[2]

@@ -27,25 +27,24 @@ from .io import mvsnet
 from .io.images import read_image, write_image
 from .io.pfm import write_pfm
 from .utils import CiderError, file_fingerprint, settings_hash
-from .views import select_sources
+from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 
 logger = logging.getLogger("cider")
 
 PACKAGED_CHECKPOINT = Path(__file__).parent / "weights" / "cider.pt"
 
 # min_source_score: sources scoring below this fraction of the view's best are not used
-# (:func:`cider_pipeline.views.select_sources`)
+# (:func:`cider_pipeline.views.select_sources`).  The network runs at the preset's D, as the
+# plane sweep does (the paper's 192 by default); until session 6 the default preset ran it at
+# 96, from a test of an earlier checkpoint; the packaged weights score better at 192
+# (docs/BENCHMARKS.md, "Session 6"), in twice the time.
 confs = {
-    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": 0.05},
-    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": 0.05},
-    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": 0.05},
+    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE},
+    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE},
+    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": MIN_RELATIVE_SCORE},
 }
 
 METHODS = ("cider", "planesweep")
-
-#: The network runs at the preset's D, as the plane sweep does (the paper's 192 by default).
-#: Until session 6 the default preset ran it at 96, from a test of an earlier checkpoint; the
-#: packaged weights score better at 192 (docs/BENCHMARKS.md, "Session 6"), in twice the time.
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -350,9 +349,10 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
                  ("min_source_score", min_source_score)):
         if v is not None:
             c[k] = v
-    c["min_source_score"] = float(c["min_source_score"])
-    if not 0 <= c["min_source_score"] <= 1:
-        raise CiderError("--min-source-score must be between 0 and 1")
+    try:
+        c["min_source_score"] = check_min_relative_score(c["min_source_score"])
+    except ValueError as e:
+        raise CiderError(str(e)) from None
     if c["num_views"] < 2:
         raise CiderError("--num-views must be at least 2 (the reference and one source)")
     if c["num_depths"] < 2:

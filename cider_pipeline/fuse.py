@@ -58,7 +58,7 @@ from .io.images import read_image
 from .io.pfm import read_pfm
 from .io.ply import write_ply
 from .utils import CiderError, file_fingerprint
-from .views import select_sources
+from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 10,
-        "min_source_score": 0.05,
+        "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
     },
     # Fewer source views checked per reference: about half the time of 'default'.
@@ -84,7 +84,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 5,
-        "min_source_score": 0.05,
+        "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
     },
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
@@ -94,7 +94,7 @@ confs = {
         "max_reproj_error": 1.0,
         "min_views": 3,
         "num_sources": 10,
-        "min_source_score": 0.05,
+        "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
     },
 }
@@ -459,9 +459,10 @@ def _settings(conf: str, overrides: dict) -> dict:
     settings["max_reproj_error"] = float(settings["max_reproj_error"])
     settings["min_views"] = int(settings["min_views"])
     settings["num_sources"] = int(settings["num_sources"])
-    settings["min_source_score"] = float(settings["min_source_score"])
-    if not 0 <= settings["min_source_score"] <= 1:
-        raise CiderError(f"min_source_score must be between 0 and 1, got {settings['min_source_score']}")
+    try:
+        settings["min_source_score"] = check_min_relative_score(settings["min_source_score"])
+    except ValueError as e:
+        raise CiderError(str(e)) from None
     settings["dedup"] = bool(settings["dedup"])
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")

@@ -29,7 +29,7 @@ NUM_SOURCES = 10
 #: A source whose score is below this fraction of the view's best source's score is not used
 #: for the view's depth map: such scores come from a handful of points far out in the Gaussian's
 #: tails (a pair that shares almost nothing at a useful angle), and averaging its correlation
-#: into the cost volume only dilutes that of the good sources (docs/BENCHMARKS.md, "Sources").
+#: into the cost volume only dilutes that of the good sources (docs/BENCHMARKS.md, "Session 6").
 MIN_RELATIVE_SCORE = 0.05
 
 DEPTH_PERCENTILES = (1.0, 99.0)
@@ -101,6 +101,15 @@ def view_selection(cameras: list[Camera], points: np.ndarray, visibility: list[n
         srcs = [(int(j), float(row[j])) for j in order if j != i and row[j] > 0]
         out.append(srcs if num_sources is None else srcs[:num_sources])
     return out
+
+
+def check_min_relative_score(value) -> float:
+    """``value`` as a float in [0, 1], the range :func:`select_sources` accepts; raises ValueError
+    otherwise (the stages turn it into their one-line error)."""
+    value = float(value)
+    if not 0 <= value <= 1:
+        raise ValueError(f"--min-source-score (min_source_score) must be between 0 and 1, got {value}")
+    return value
 
 
 def select_sources(sources, num_sources: int, min_relative_score: float = MIN_RELATIVE_SCORE) -> list[int]:

@@ -201,8 +201,8 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      min_source_score=o["min_source_score"], device=o["device"], overwrite=overwrite, use_adapted=not o.get("no_adapted"),
-                      max_memory=o.get("max_memory"))
+                      min_source_score=o["min_source_score"], device=o["device"], overwrite=overwrite,
+                      use_adapted=not o.get("no_adapted"), max_memory=o.get("max_memory"))
 
 
 def _run_fuse(out, o, overwrite, output=None):
@@ -210,7 +210,8 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite, masks=o.get("masks"))
+                     min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite,
+                     masks=o.get("masks"))
 
 
 def _report_sfm(s):

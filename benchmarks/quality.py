@@ -69,9 +69,10 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         t = time.time()
         ck = None if adapted is not None and not adapted["kept_original"] else args.checkpoint
         d = depth.main(ws, "default", method="cider" if m.startswith("cider") else m, checkpoint=ck, max_size=args.max_size,
-                       num_depths=args.num_depths, num_views=args.num_views, progress=False)
+                       num_depths=args.num_depths, num_views=args.num_views,
+                       min_source_score=args.min_source_score, progress=False)
         t_depth = time.time() - t
-        f = fuse.main(ws, progress=False)
+        f = fuse.main(ws, min_source_score=args.min_source_score, progress=False)
         ref = out / "reference.npz"  # one sparse reference per set, shared by the methods
         de = evaluate.main_depth(ws, gt, image_dir=images, progress=False, reference_cache=ref)
         cl = evaluate.main_cloud(ws / "fused.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
@@ -80,7 +81,8 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
                       "hull_precision_tol", "hull_tolerance_px", "threshold", "points")
         masked = None
         if masks is not None:  # the same depth maps fused with the object masks (`cider fuse --masks`)
-            fm = fuse.main(ws, output=ws / "fused_masked.ply", masks=masks, overwrite=True, progress=False)
+            fm = fuse.main(ws, output=ws / "fused_masked.ply", masks=masks, min_source_score=args.min_source_score,
+                           overwrite=True, progress=False)
             cm = evaluate.main_cloud(ws / "fused_masked.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
                                      progress=False, reference_cache=ref)
             masked = {"fused_points": fm.get("num_points"), **{k: cm.get(k) for k in cloud_keys}}
@@ -134,6 +136,8 @@ def main(argv=None):
     ap.add_argument("--max-size", type=int, default=None)
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
+    ap.add_argument("--min-source-score", type=float, default=None,
+                    help="`cider depth` and `cider fuse --min-source-score` (default: theirs, 0.05).")
     ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")
     ap.add_argument("--adapt-ema", type=float, default=None, help="`cider adapt --ema` for cider-adapt*.")
     ap.add_argument("--tag", default=None, help="Name the results METHOD-TAG (workspace OUT/SET/METHOD-TAG), "

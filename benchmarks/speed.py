@@ -93,9 +93,11 @@ def child(args) -> dict:
     """One measurement (runs in its own process)."""
     import torch
 
-    from cider_pipeline.model import CIDER, PRESETS
+    from cider_pipeline.model import CIDER, PRESETS, cost_volume, network
     from cider_pipeline.model.optimize import for_inference
 
+    cost_volume.PLANE_BLOCKS = not args.no_plane_blocks
+    network.PLANE_HEADS = not args.no_plane_heads
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
@@ -132,6 +134,7 @@ def child(args) -> dict:
            "device": str(dev), "threads": torch.get_num_threads(), "seconds": min(times), "all_seconds": times,
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
            "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
+           "plane_blocks": not args.no_plane_blocks, "plane_heads": not args.no_plane_heads,
            "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_")}
     res["forward_rss"] = res["peak_rss"] - base_rss
     if dev.type == "cuda":
@@ -165,8 +168,9 @@ def run_child(model, size, D, args) -> dict:
     cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
            "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
            "--threads", str(args.threads)]
-    if args.no_channels_last:
-        cmd.append("--no-channels-last")
+    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads"):
+        if getattr(args, flag):
+            cmd.append("--" + flag.replace("_", "-"))
     if args.depth_slab is not None:
         cmd += ["--depth-slab", str(args.depth_slab)]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -368,6 +372,11 @@ def main(argv=None) -> None:
     a.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     a.add_argument("--device", default="cpu")
     a.add_argument("--no-channels-last", action="store_true")
+    a.add_argument("--no-plane-blocks", action="store_true",
+                   help="warp each view's planes as one batch element (grid_sample on one thread), as before "
+                        "session 7")
+    a.add_argument("--no-plane-heads", action="store_true",
+                   help="run the output heads as 3D convolutions, as before session 7")
     a.add_argument("--depth-slab", type=int, default=None,
                    help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
                         "the network's default_depth_slab)")
@@ -384,6 +393,8 @@ def main(argv=None) -> None:
     c.add_argument("--threads", type=int, default=0)
     c.add_argument("--device", default="cpu")
     c.add_argument("--no-channels-last", action="store_true")
+    c.add_argument("--no-plane-blocks", action="store_true")
+    c.add_argument("--no-plane-heads", action="store_true")
     c.add_argument("--depth-slab", type=int, default=None)
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
     f.add_argument("workspace")

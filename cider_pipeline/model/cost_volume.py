@@ -123,6 +123,48 @@ def build_cost_volume(ref_feat: Tensor, src_feats: Union[Tensor, Sequence[Tensor
     raise ValueError(f"unknown similarity {similarity!r} (expected 'agc' or 'variance')")
 
 
+#: split each chunk's planes into blocks warped as a batch (:func:`plane_blocks`); False: one
+#: batch element per view, as before (``benchmarks/speed.py inference --no-plane-blocks``)
+PLANE_BLOCKS = True
+
+
+def plane_blocks(num_planes: int, batch: int, device: torch.device) -> int:
+    """Blocks the inference path splits a chunk's depth planes into, warped as one batch.
+
+    PyTorch's CPU ``grid_sample`` parallelises over the batch only, so a batch of one runs on
+    one thread: with the planes in ``k`` blocks (``k`` dividing them, at most the threads per
+    batch element) every thread samples a block (docs/BENCHMARKS.md: 1.9 x on 2 threads).
+    The same samples, so the same values.
+    """
+    if device.type != "cpu" or not PLANE_BLOCKS:
+        return 1
+    k = max(1, min(num_planes, torch.get_num_threads() // max(1, batch)))
+    while num_planes % k:
+        k -= 1
+    return k
+
+
+def _warp_blocks(src, K_ref, R_ref, t_ref, K_src, R_src, t_src, dep, hw, k):
+    """:func:`homography_warp` of ``dep`` (B, Dc) with the planes in ``k`` blocks as a batch of
+    B k (block-major within each batch element): (B k, C, Dc / k, H, W)."""
+    if k == 1:
+        return homography_warp(src, K_ref, R_ref, t_ref, K_src, R_src, t_src, dep, out_hw=hw)
+    B = src.shape[0]
+
+    def rep(m):
+        return m.repeat_interleave(k, dim=0)
+
+    if B == 1:  # a stride-0 batch: no copy of the features
+        src = src.expand(k, *src.shape[1:])
+        if _geometry.CHANNELS_LAST_SAMPLING:  # homography_warp would copy it anyway
+            src = src.contiguous(memory_format=torch.channels_last)
+    else:
+        src = rep(src).contiguous(memory_format=torch.channels_last) if _geometry.CHANNELS_LAST_SAMPLING \
+            else rep(src)
+    return homography_warp(src, rep(K_ref), rep(R_ref), rep(t_ref), rep(K_src), rep(R_src), rep(t_src),
+                           dep.reshape(B * k, -1), out_hw=hw)
+
+
 def default_depth_chunk(num_depths: int, channels: int, out_channels: int) -> int:
     """Planes warped at a time: the chunk's warped volume is at most the output's size."""
     return max(1, min(num_depths, (num_depths * out_channels) // channels))
@@ -157,13 +199,18 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
     for d0 in range(0, D, depth_chunk):
         d1 = min(D, d0 + depth_chunk)
         dep = depths[:, d0:d1]
+        # the chunk's planes in k blocks, warped as a batch of B k (block-major per batch
+        # element): grid_sample's CPU kernel runs one thread per batch element (plane_blocks)
+        k = plane_blocks(d1 - d0, B, ref_feat.device)
+        Dk = (d1 - d0) // k
+        ref_k = ref_vol.repeat_interleave(k, dim=0) if B > 1 and k > 1 else ref_vol
         if similarity == "agc":
             acc = None
             for s in range(S):
-                warped = homography_warp(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
-                                         dep, out_hw=(H, W))
-                warped.mul_(ref_vol)
-                corr = warped.view(B, groups, per, d1 - d0, H, W).sum(dim=2)
+                warped = _warp_blocks(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
+                                      dep, (H, W), k)                     # (B k, C, Dk, H, W)
+                warped.mul_(ref_k)
+                corr = warped.view(B * k, groups, per, Dk, H, W).sum(dim=2)
                 del warped
                 if acc is None:
                     acc = corr
@@ -171,26 +218,26 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
                     acc.add_(corr)
                 del corr
             acc.div_(per).div_(S)
-            if as_chunks:
-                chunks.append(empty(d1 - d0).copy_(acc))
-            else:
-                out[:, :, d0:d1] = acc
-            del acc
         else:
-            vol_sum = ref_vol.expand(B, C, d1 - d0, H, W).clone()
-            vol_sq = vol_sum * vol_sum
+            vol_sum = ref_k.expand(B * k, C, Dk, H, W).clone()
+            acc = vol_sum * vol_sum                                       # the sum of squares
             for s in range(S):
-                warped = homography_warp(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
-                                         dep, out_hw=(H, W))
+                warped = _warp_blocks(srcs[s], K_ref, R_ref, t_ref, K_src[:, s], R_src[:, s], t_src[:, s],
+                                      dep, (H, W), k)
                 vol_sum.add_(warped)
-                vol_sq.addcmul_(warped, warped)
+                acc.addcmul_(warped, warped)
                 del warped
             n = S + 1
             vol_sum.div_(n)
-            vol_sq.div_(n).sub_(vol_sum.mul_(vol_sum))
-            if as_chunks:
-                chunks.append(empty(d1 - d0).copy_(vol_sq))
-            else:
-                out[:, :, d0:d1] = vol_sq
-            del vol_sum, vol_sq
+            acc.div_(n).sub_(vol_sum.mul_(vol_sum))
+            del vol_sum
+        # (B k, c, Dk, H, W) -> planes [d0, d1) of (B, c, D, H, W): block j holds d0 + j Dk ...
+        blocks = acc.view(B, k, out_c, Dk, H, W).transpose(1, 2)
+        if as_chunks:
+            chunk = empty(d1 - d0)
+            chunk.view(B, out_c, k, Dk, H, W).copy_(blocks)
+            chunks.append(chunk)
+        else:
+            out[:, :, d0:d1].view(B, out_c, k, Dk, H, W).copy_(blocks)
+        del acc, blocks
     return chunks if as_chunks else out

@@ -233,9 +233,9 @@ class CostRegularization(nn.Module):
             outs = []
             for i, unet in enumerate(self.unets):
                 if all_heads:
-                    outs.append(self.heads[i](x).squeeze(1))
+                    outs.append(head_by_planes(self.heads[i], x))
                 x = unet.streamed(x, slab)
-            outs.append(self.heads[-1](x).squeeze(1))
+            outs.append(head_by_planes(self.heads[-1], x))
             return outs
         x = holder.pop()
         x = self.res(torch.cat(x, dim=2) if isinstance(x, list) else x)
@@ -246,6 +246,41 @@ class CostRegularization(nn.Module):
             x = unet(x)
         outs.append(self.heads[-1](x).squeeze(1))
         return outs
+
+
+#: run the 1-channel heads of the streamed inference as plane-wise 2D convolutions
+#: (:func:`head_by_planes`); False: as the 3D convolutions they are
+#: (``benchmarks/speed.py inference --no-plane-heads``)
+PLANE_HEADS = True
+
+
+def head_by_planes(head: nn.Conv3d, x: Tensor) -> Tensor:
+    """``head(x).squeeze(1)`` for a 3x3x3, padding-1, stride-1 conv to one channel, on the CPU
+    as one 2D convolution of all depth planes to three channels (one per depth tap) and a
+    shifted sum of those: ``out[d] = Y[d-1, 0] + Y[d, 1] + Y[d+1, 2]``.
+
+    oneDNN runs a 3D convolution to a single channel at a tenth of its usual rate; the 2D
+    form about 2.7 x faster (docs/BENCHMARKS.md).  A channels-last-3D ``x`` is read in place
+    (its planes are a channels-last 2D batch).  Equal to the 3D convolution up to float
+    rounding (``tests/model/test_model_network.py``).
+    """
+    if not PLANE_HEADS or x.device.type != "cpu" or head.out_channels != 1 or head.bias is not None \
+            or tuple(head.kernel_size) != (3, 3, 3) or tuple(head.padding) != (1, 1, 1) \
+            or tuple(head.stride) != (1, 1, 1) or tuple(head.dilation) != (1, 1, 1) or head.groups != 1:
+        return head(x).squeeze(1)
+    B, C, D, H, W = x.shape
+    w2 = head.weight[0].transpose(0, 1)              # (3 depth taps, C, 3, 3)
+    if x.is_contiguous(memory_format=torch.channels_last_3d):
+        w2 = w2.contiguous(memory_format=torch.channels_last)
+    out = torch.empty((B, D, H, W), dtype=x.dtype, device=x.device)
+    for b in range(B):
+        y = F.conv2d(x[b].transpose(0, 1), w2, padding=1)  # (D, 3, H, W): the planes as a batch
+        o = out[b]
+        o.copy_(y[:, 1])
+        if D > 1:
+            o[1:].add_(y[:-1, 0])
+            o[:-1].add_(y[1:, 2])
+    return out
 
 
 def default_depth_slab(num_depths: int) -> int:

@@ -322,3 +322,46 @@ def test_cost_volume_as_chunks_concatenates_to_the_volume():
                                   similarity=sim, depth_chunk=3, as_chunks=True)
         assert [p.shape[2] for p in parts] == [3, 3, 3, 1]
         torch.testing.assert_close(torch.cat(parts, dim=2), whole, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("shape,channels_last", [((1, 16, 7, 5, 6), False), ((2, 16, 9, 4, 5), True),
+                                                 ((1, 8, 1, 3, 4), True), ((1, 4, 2, 3, 3), False)])
+def test_head_by_planes_equals_the_3d_convolution(shape, channels_last):
+    """The heads as plane-wise 2D convolutions (three depth taps, shifted sum) equal the 3D
+    convolution: 1e-12 in float64 (rounding order only), for one plane, two, and odd sizes."""
+    from cider_pipeline.model.network import head_by_planes
+
+    g = torch.Generator().manual_seed(3)
+    head = torch.nn.Conv3d(shape[1], 1, 3, padding=1, bias=False).double()
+    head.weight.data = torch.randn(head.weight.shape, generator=g, dtype=torch.float64)
+    x = torch.randn(shape, generator=g, dtype=torch.float64)
+    if channels_last:
+        head = head.to(memory_format=torch.channels_last_3d)
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    with torch.no_grad():
+        want = head(x).squeeze(1)
+        got = head_by_planes(head, x)
+    assert got.shape == want.shape == (shape[0], *shape[2:])
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_head_by_planes_leaves_other_convolutions_to_torch(monkeypatch):
+    """A head it cannot rewrite (bias, other kernel) or the flag off: the 3D convolution itself."""
+    from cider_pipeline.model import network
+
+    x = torch.randn(1, 4, 3, 5, 5)
+    calls = []
+    real = torch.nn.functional.conv2d
+    monkeypatch.setattr(network.F, "conv2d", lambda *a, **k: calls.append(1) or real(*a, **k))
+    with torch.no_grad():
+        for head in (torch.nn.Conv3d(4, 1, 3, padding=1, bias=True),
+                     torch.nn.Conv3d(4, 1, (1, 3, 3), padding=(0, 1, 1), bias=False)):
+            torch.testing.assert_close(network.head_by_planes(head, x), head(x).squeeze(1))
+        assert not calls
+        head = torch.nn.Conv3d(4, 1, 3, padding=1, bias=False)
+        monkeypatch.setattr(network, "PLANE_HEADS", False)
+        torch.testing.assert_close(network.head_by_planes(head, x), head(x).squeeze(1))
+        assert not calls
+        monkeypatch.setattr(network, "PLANE_HEADS", True)
+        network.head_by_planes(head, x)
+        assert calls

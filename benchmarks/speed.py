@@ -79,11 +79,24 @@ def conv_flops(model, fn):
             n = out.numel() // out.shape[1]
             total[0] += 2 * n * k * m.in_channels * m.out_channels // m.groups
 
+    from cider_pipeline.model import network
+
+    plain_head = network.head_by_planes
+
+    def head_by_planes(head, x):  # run as a 2D convolution, the head's hook does not see it:
+        before = total[0]         # count the 3D head's multiply-adds (the same number)
+        out = plain_head(head, x)
+        if total[0] == before:
+            total[0] += 2 * out.numel() * 27 * head.in_channels // head.groups
+        return out
+
     hs = [m.register_forward_hook(hook) for m in model.modules()
           if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d, nn.ConvTranspose2d))]
+    network.head_by_planes = head_by_planes
     try:
         res = fn()
     finally:
+        network.head_by_planes = plain_head
         for h in hs:
             h.remove()
     return res, total[0]

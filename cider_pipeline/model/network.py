@@ -175,11 +175,15 @@ class UNet3D(nn.Module):
         return F.relu_(self.conv6(c5, x.shape[2:]).add_(x))
 
     def streamed(self, x: Tensor, slab: int) -> Tensor:
-        """Inference: :meth:`forward` with the last layer (full resolution) run in depth slabs
-        and its sum written into ``x`` (overwritten; it is also returned)."""
+        """Inference: :meth:`forward` with both transposed layers run in depth slabs, each
+        slab's sum written into the skip tensor in place (layer 5's into ``c2``, so that no
+        second half-resolution volume is alive beside it; layer 6's into ``x``, which is
+        overwritten and returned)."""
         c2 = self.conv2(self.conv1(x))
         c4 = self.conv4(self.conv3(c2))
-        c5 = F.relu_(self.conv5(c4, c2.shape[2:]).add_(c2))
+        for d0, d1, h in self.conv5.depth_slabs(c4, c2.shape[2:], max(2, slab // 2)):
+            F.relu_(c2[:, :, d0:d1].add_(h))     # the slabs read c4 only: c2 may change under them
+        c5 = c2
         del c2, c4
         for d0, d1, h in self.conv6.depth_slabs(c5, x.shape[2:], slab):
             F.relu_(x[:, :, d0:d1].add_(h))

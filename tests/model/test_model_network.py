@@ -365,3 +365,31 @@ def test_head_by_planes_leaves_other_convolutions_to_torch(monkeypatch):
         monkeypatch.setattr(network, "PLANE_HEADS", True)
         network.head_by_planes(head, x)
         assert calls
+
+
+@pytest.mark.parametrize("D,slab", [(17, 4), (12, 6), (5, 2)])
+def test_unet_streamed_adds_both_transposed_layers_slab_by_slab(exact_slabs, D, slab):
+    """UNet3D.streamed: layer 5 (into the half-resolution skip, in place) and layer 6 (into the
+    input) both run in depth slabs, and the result equals the plain forward (float64, rounding)."""
+    from cider_pipeline.model.network import UNet3D
+
+    torch.manual_seed(1)
+    unet = UNet3D(4, 6, 8).double().eval()
+    for m in unet.modules():
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 1.5)
+    x = torch.randn(2, 4, D, 7, 6, dtype=torch.float64)
+    calls = {"conv5": 0, "conv6": 0}
+    hooks = [getattr(unet, k).deconv.register_forward_hook(lambda *a, k=k: calls.__setitem__(k, calls[k] + 1))
+             for k in calls]
+    with torch.no_grad():
+        want = unet(x.clone())
+        for k in calls:
+            calls[k] = 0
+        got = unet.streamed(x.clone(), slab)
+    for h in hooks:
+        h.remove()
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    half = (D + 1) // 2
+    assert calls["conv5"] == max(1, half // max(2, slab // 2)) and calls["conv6"] == max(1, D // slab)

@@ -149,20 +149,14 @@ def _warp_blocks(src, K_ref, R_ref, t_ref, K_src, R_src, t_src, dep, hw, k):
     B k (block-major within each batch element): (B k, C, Dc / k, H, W)."""
     if k == 1:
         return homography_warp(src, K_ref, R_ref, t_ref, K_src, R_src, t_src, dep, out_hw=hw)
-    B = src.shape[0]
 
     def rep(m):
         return m.repeat_interleave(k, dim=0)
 
-    if B == 1:  # a stride-0 batch: no copy of the features
-        src = src.expand(k, *src.shape[1:])
-        if _geometry.CHANNELS_LAST_SAMPLING:  # homography_warp would copy it anyway
-            src = src.contiguous(memory_format=torch.channels_last)
-    else:
-        src = rep(src).contiguous(memory_format=torch.channels_last) if _geometry.CHANNELS_LAST_SAMPLING \
-            else rep(src)
+    # a batch of one as a stride-0 expansion (homography_warp makes its own channels-last copy)
+    src = src.expand(k, *src.shape[1:]) if src.shape[0] == 1 else rep(src)
     return homography_warp(src, rep(K_ref), rep(R_ref), rep(t_ref), rep(K_src), rep(R_src), rep(t_src),
-                           dep.reshape(B * k, -1), out_hw=hw)
+                           dep.reshape(-1, dep.shape[1] // k), out_hw=hw)
 
 
 def default_depth_chunk(num_depths: int, channels: int, out_channels: int) -> int:

@@ -374,11 +374,7 @@ def test_unet_streamed_adds_both_transposed_layers_slab_by_slab(exact_slabs, D, 
     from cider_pipeline.model.network import UNet3D
 
     torch.manual_seed(1)
-    unet = UNet3D(4, 6, 8).double().eval()
-    for m in unet.modules():
-        if isinstance(m, torch.nn.BatchNorm3d):
-            m.running_mean.uniform_(-0.2, 0.2)
-            m.running_var.uniform_(0.5, 1.5)
+    unet = _random_bn_stats(UNet3D(4, 6, 8)).double().eval()
     x = torch.randn(2, 4, D, 7, 6, dtype=torch.float64)
     calls = {"conv5": 0, "conv6": 0}
     hooks = [getattr(unet, k).deconv.register_forward_hook(lambda *a, k=k: calls.__setitem__(k, calls[k] + 1))

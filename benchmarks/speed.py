@@ -266,16 +266,18 @@ def fusion(args) -> dict:
     times = {"ours": [], "colmap": []}
     for _ in range(max(1, args.repeats)):   # alternating, so that load changes hit both alike
         t0 = time.perf_counter()
-        s = fuse.main(ws, output=ours_ply, overwrite=True, progress=False)
+        s = fuse.main(ws, args.preset, output=ours_ply, overwrite=True, progress=False)
         times["ours"].append(time.perf_counter() - t0)
         o.min_num_pixels = s["settings"]["min_views"]       # the same consistency rules where COLMAP has them
         o.max_reproj_error = s["settings"]["max_reproj_error"]
         o.max_depth_error = s["settings"]["max_rel_depth_diff"]
+        if s["settings"].get("max_normal_error") is not None:  # else COLMAP's own check (10 deg)
+            o.max_normal_error = s["settings"]["max_normal_error"]
         t0 = time.perf_counter()
         rec = pycolmap.stereo_fusion(colmap_ply, ws, input_type="geometric", options=o, output_type="ply")
         times["colmap"].append(time.perf_counter() - t0)
     t_ours, t_colmap = min(times["ours"]), min(times["colmap"])
-    res = {"workspace": str(ws), "repeats": len(times["ours"]),
+    res = {"workspace": str(ws), "repeats": len(times["ours"]), "preset": args.preset,
            "ours": {"seconds": t_ours, "first_seconds": times["ours"][0], "all_seconds": times["ours"],
                     "points": s["num_points"]},
            "colmap": {"seconds": t_colmap, "first_seconds": times["colmap"][0], "all_seconds": times["colmap"],
@@ -414,6 +416,9 @@ def main(argv=None) -> None:
     f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")
     f.add_argument("--images", default=None)
     f.add_argument("--masks", default=None)
+    f.add_argument("--preset", default="default",
+                   help="our fusion preset; COLMAP gets its normal check where the preset has one, "
+                        "else keeps its own (10 deg)")
     f.add_argument("--out-dir", default="bench/speed_fusion")
     f.add_argument("--repeats", type=int, default=3,
                    help="runs of each fuser, alternating; the fastest is reported (the first too)")

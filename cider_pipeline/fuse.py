@@ -15,7 +15,10 @@ For every reference view ``r`` (in order) and every pixel with ``conf >= min_con
 3. back-project that source pixel (its centre, at its own depth) to ``X_s`` and project
    ``X_s`` into ``r``; the pair is consistent when the distance to the reference pixel centre is
    ``< max_reproj_error`` pixels (at the depth maps' resolution) and
-   ``|z_r(X_s) - d_r| / d_r < max_rel_depth_diff``.
+   ``|z_r(X_s) - d_r| / d_r < max_rel_depth_diff``; with ``max_normal_error`` set (degrees;
+   not part of the MVSNet/CIDER rules, off in the ``default`` preset), also the angle between
+   the source pixel's and the reference pixel's normals (below) must be below it, as in
+   COLMAP's fusion (``StereoFusion.max_normal_error``, 10 deg there).
 
    Because ``X_s`` is a real measurement (a pixel centre at its stored depth, as in COLMAP's
    fusion) rather than an interpolated one, the reprojection error of a perfect surface is the
@@ -76,6 +79,21 @@ confs = {
         "num_sources": 10,
         "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
+        "max_normal_error": None,
+    },
+    # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
+    # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
+    # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
+    # benchmark set (docs/BENCHMARKS.md, "Fusion against COLMAP's").
+    "normals": {
+        "min_confidence": 0.8,
+        "max_rel_depth_diff": 0.01,
+        "max_reproj_error": 1.0,
+        "min_views": 3,
+        "num_sources": 10,
+        "min_source_score": MIN_RELATIVE_SCORE,
+        "dedup": True,
+        "max_normal_error": 10.0,
     },
     # Fewer source views checked per reference: about half the time of 'default'.
     "fast": {
@@ -86,6 +104,7 @@ confs = {
         "num_sources": 5,
         "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
+        "max_normal_error": None,
     },
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
     "high": {
@@ -96,6 +115,7 @@ confs = {
         "num_sources": 10,
         "min_source_score": MIN_RELATIVE_SCORE,
         "dedup": True,
+        "max_normal_error": None,
     },
 }
 
@@ -150,6 +170,7 @@ class _Views:
         self.valid = np.zeros(total, bool)
         self.X = np.zeros((3, total))
         self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
+        self._have_normal = np.zeros(total, bool)
         self.used = np.zeros(total, bool)
         self._depths, self._cameras = depths, cameras
 
@@ -176,6 +197,8 @@ class _Views:
 
         need = np.zeros(self.valid.size, bool)
         need[pixels] = True
+        need &= ~self._have_normal  # computed by an earlier call
+        self._have_normal |= need
         for i, (depth, cam) in enumerate(zip(self._depths, self._cameras)):
             a, b = self.offset[i], self.offset[i + 1]
             flat = np.flatnonzero(need[a:b])
@@ -203,10 +226,13 @@ class _SourceGeometry:
 
 
 def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
-                      depth_r: np.ndarray, max_reproj_error: float, max_rel_depth_diff: float):
+                      depth_r: np.ndarray, max_reproj_error: float, max_rel_depth_diff: float,
+                      min_cos_normal: float | None = None):
     """The consistent (candidate, source pixel) pairs of reference candidates ``flat_r`` (flat
     pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
-    positions in ``flat_r`` and global source pixels, ordered by source, then candidate."""
+    positions in ``flat_r`` and global source pixels, ordered by source, then candidate.
+    ``min_cos_normal``: also require this cosine between the two pixels' normals (``V.normal``
+    filled at every valid pixel)."""
     g_r = a + flat_r
     x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
     P = geo.P
@@ -228,7 +254,12 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
         dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) / zb - (f // W + 0.5)
         d = depth_r[f].astype(np.float64)
         good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d) / d < max_rel_depth_diff)
-    return cand[good], g_s[good]
+    cand, g_s = cand[good], g_s[good]
+    if min_cos_normal is not None:
+        n, g_c = V.normal, a + flat_r[cand]
+        ok = n[0, g_c] * n[0, g_s] + n[1, g_c] * n[1, g_s] + n[2, g_c] * n[2, g_s] >= min_cos_normal
+        cand, g_s = cand[ok], g_s[ok]
+    return cand, g_s
 
 
 def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
@@ -274,6 +305,16 @@ def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
     return table
 
 
+def _min_cos_normal(max_normal_error: float | None) -> float | None:
+    """The cosine of ``max_normal_error`` (degrees), None for no check (None, or >= 180)."""
+    if max_normal_error is None:
+        return None
+    e = float(max_normal_error)
+    if not 0 < e:
+        raise ValueError(f"max_normal_error must be positive (degrees), got {max_normal_error}")
+    return None if e >= 180 else float(np.cos(np.radians(e)))
+
+
 # --- the core -------------------------------------------------------------------------------
 
 def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
@@ -281,7 +322,8 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                sources: Sequence[Sequence[int]], min_confidence: float = 0.8,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
-               dedup: bool = True, progress: Callable[[int], None] | None = None) -> FusionResult:
+               dedup: bool = True, max_normal_error: float | None = None,
+               progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse depth maps by geometric consistency (see the module docstring for the method).
 
     ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
@@ -289,8 +331,8 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     resolution, or a ``concurrent.futures.Future`` of one, waited for only when the colours are
     summed at the end, so that decoding can overlap the fusion; None = grey), ``sources[i]``:
     positions in these lists of the views to check view i against, ``masks[i]``: optional HxW
-    bool, False pixels are neither reference nor evidence.  ``progress(i)`` is called after
-    reference view ``i``.
+    bool, False pixels are neither reference nor evidence.  ``max_normal_error``: degrees, or
+    None (no normal check).  ``progress(i)`` is called after reference view ``i``.
 
     Each reference view is checked against all its sources in one batched pass (arrays of
     sources x candidates); every point's sums (position, normal, colour) are taken at the end,
@@ -305,11 +347,14 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     _check_inputs(depths, confs, cameras, colors, sources, masks)
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
+    min_cos_normal = _min_cos_normal(max_normal_error)
     depths = [np.asarray(d, dtype=np.float32) for d in depths]
     valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
                         min_confidence, None if masks is None else masks[i]) for i in range(n)]
     V = _Views(depths, valid, cameras)
     proj = [_projection(c) for c in cameras]
+    if min_cos_normal is not None:
+        V.normals_at(np.flatnonzero(V.valid))  # every pixel may be a reference or a source
 
     # contributions of the kept points: global pixel and point id, per reference the reference
     # pixels first, then the consistent source pixels in source order
@@ -333,7 +378,8 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
             # every candidate's pairs lie in one block, by source: the order of the sums holds
             step = max(256, _BLOCK // len(src))
             found = [_consistent_pairs(V, geo, proj[r], flat_r[i:i + step], a, W, depth_r,
-                                       max_reproj_error, max_rel_depth_diff) for i in range(0, N, step)]
+                                       max_reproj_error, max_rel_depth_diff, min_cos_normal)
+                     for i in range(0, N, step)]
             cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
             g_s = np.concatenate([g for _, g in found])
             count += np.bincount(cand, minlength=N)
@@ -464,6 +510,12 @@ def _settings(conf: str, overrides: dict) -> dict:
     except ValueError as e:
         raise CiderError(str(e)) from None
     settings["dedup"] = bool(settings["dedup"])
+    mne = settings["max_normal_error"]
+    settings["max_normal_error"] = None if mne is None or float(mne) == 0 else float(mne)  # 0: off
+    try:
+        _min_cos_normal(settings["max_normal_error"])
+    except ValueError as e:
+        raise CiderError(str(e)) from None
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
     return settings
@@ -529,13 +581,16 @@ def _summary_from_record(record: dict) -> dict:
 
 def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
-         max_reproj_error: float | None = None, min_source_score: float | None = None, output=None,
+         max_reproj_error: float | None = None, min_source_score: float | None = None,
+         max_normal_error: float | None = None, output=None,
          overwrite: bool = False, progress: bool = True, masks=None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
 
     Each view is checked against the sources ``cider depth`` gives it: those of ``pair.txt``
     scoring at least ``min_source_score`` times the best one (:func:`~cider_pipeline.views.select_sources`),
     up to ``num_sources``, among the views with depth maps.
+
+    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check (module docstring).
 
     ``masks``: a folder of object masks (one image per view, see :func:`find_masks`; white =
     object): pixels outside a view's mask are neither fused nor used as evidence (COLMAP's
@@ -551,7 +606,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     root = Path(workspace_dir)
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
                                 "max_rel_depth_diff": max_rel_depth_diff,
-                                "max_reproj_error": max_reproj_error, "min_source_score": min_source_score})
+                                "max_reproj_error": max_reproj_error, "min_source_score": min_source_score,
+                                "max_normal_error": max_normal_error})
     output = root / ws.FUSED if output is None else Path(output)
     views = ws.load_views(root)
 
@@ -615,6 +671,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
                                     max_rel_depth_diff=settings["max_rel_depth_diff"],
                                     max_reproj_error=settings["max_reproj_error"],
                                     min_views=settings["min_views"], dedup=settings["dedup"],
+                                    max_normal_error=settings["max_normal_error"],
                                     masks=view_masks if mask_files else None,
                                     progress=lambda i: bar.update(1))
         finally:
@@ -654,6 +711,7 @@ if __name__ == "__main__":
     parser.add_argument("--min_views", type=int)
     parser.add_argument("--max_rel_depth_diff", type=float)
     parser.add_argument("--max_reproj_error", type=float)
+    parser.add_argument("--max_normal_error", type=float)
     parser.add_argument("--output", type=Path)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
@@ -661,6 +719,6 @@ if __name__ == "__main__":
     try:
         print(main(args.workspace, args.conf, min_confidence=args.min_confidence, min_views=args.min_views,
                    max_rel_depth_diff=args.max_rel_depth_diff, max_reproj_error=args.max_reproj_error,
-                   output=args.output, overwrite=args.overwrite))
+                   max_normal_error=args.max_normal_error, output=args.output, overwrite=args.overwrite))
     except CiderError as e:
         raise SystemExit(f"error: {e}")

@@ -165,8 +165,11 @@ def depth_options(f):
 
 def fuse_options(f):
     opts = [
-        click.option("--fuse-preset", type=click.Choice(["fast", "default", "high"]), default="default",
-                     show_default=True, help="Fusion preset."),
+        click.option("--fuse-preset", type=click.Choice(["fast", "default", "normals", "high"]), default="default",
+                     show_default=True,
+                     help="Fusion preset: 'default' the paper's rules; 'normals' adds COLMAP's normal "
+                          "check (10 deg: fewer points, a higher F-score on every benchmark set); 'fast' "
+                          "checks 5 sources; 'high' is stricter."),
         click.option("--min-views", type=int, default=None,
                      help="Keep a pixel consistent in at least this many views, the reference itself "
                           "counted (default 3: the reference and two sources)."),
@@ -176,6 +179,9 @@ def fuse_options(f):
                      help="Largest relative depth difference of a consistent view (default 0.01)."),
         click.option("--max-reproj-error", type=float, default=None,
                      help="Largest reprojection error in pixels of the depth map (default 1)."),
+        click.option("--max-normal-error", type=float, default=None,
+                     help="Largest angle in degrees between a consistent view's normal and the "
+                          "reference's (default: none; 10 with --fuse-preset normals; 0 turns it off)."),
         click.option("--masks", type=click.Path(), default=None,
                      help="Folder of object masks, one image per photo (same name or stem; white = keep): "
                           "pixels outside are not fused (a depth pixel must lie wholly inside its mask)."),
@@ -210,7 +216,7 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite,
+                     max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite,
                      masks=o.get("masks"))
 
 

@@ -41,7 +41,8 @@ def fuse_views_plain(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] |
                sources: Sequence[Sequence[int]], min_confidence: float = 0.8,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
-               dedup: bool = True, progress: Callable[[int], None] | None = None) -> FusionResult:
+               dedup: bool = True, max_normal_error: float | None = None,
+               progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse depth maps by geometric consistency (see the module docstring for the method).
 
     ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
@@ -99,6 +100,9 @@ def fuse_views_plain(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] |
             d_idx = d_ref[idx]
             rel = np.abs(z_back - d_idx) / d_idx
             good = (err < max_reproj_error) & (rel < max_rel_depth_diff)
+            if max_normal_error is not None:   # the angle between the two pixels' world normals
+                cos = np.sum(view_r.normal[flat_r[idx]] * view_s.normal[flat_s], axis=1)
+                good &= cos >= np.cos(np.radians(max_normal_error))
             idx = idx[good]
             count[idx] += 1
             hits.append((s, idx, flat_s[good], X_s[good]))

@@ -154,10 +154,10 @@ def test_batched_fusion_equals_the_plain_loop(dedup):
     masks[1][:, :20] = False
     sources = [s[: 3 + i % 5] for i, s in enumerate(sources)]
     sources[6] = []
-    for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}):
+    for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}, {"max_normal_error": 10.0}):
         a = fuse_views_plain(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
         b = fuse_views(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
-        assert a.stats["num_points"] > 1000
+        assert a.stats["num_points"] > (500 if "max_normal_error" in kw else 1000)
         assert_same_fusion(a, b)
     # colours may be futures, resolved at the end
     from concurrent.futures import ThreadPoolExecutor
@@ -232,6 +232,34 @@ def test_reprojection_check():
     assert np.allclose(good.points[:, 2], 5.0, atol=1e-5)
     strict = fuse_views(d, ones, [ref, src], None, [[1], []], max_reproj_error=0.4, **kw)
     assert strict.stats["num_points"] == 0
+
+
+def test_normal_check():
+    """A source whose depth map is a plane tilted by 20 deg about the line x = 0 of the true plane
+    z = 5 agrees in depth near that line only; there the normal check decides: 10 deg rejects it,
+    30 deg and no check keep it.  The other source sees the true plane (normals equal)."""
+    cams = plane_cameras([0.0, 0.2, 0.4])
+    tilt = np.radians(20.0)
+    src = cams[2]
+    uv = src.pixel_grid().reshape(-1, 2)
+    rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(src.K).T @ src.R  # camera z = 1
+    C = src.center
+    # the tilted plane z = 5 + tan(tilt) x (world): C_z + d r_z = 5 + tan(tilt) (C_x + d r_x)
+    d_tilted = (5 + np.tan(tilt) * C[0] - C[2]) / (rays[:, 2] - np.tan(tilt) * rays[:, 0])
+    depths = [plane_depth(cams[0]), plane_depth(cams[1]), d_tilted.reshape(30, 40).astype(np.float32)]
+    kw = dict(min_views=3, dedup=False)
+    sources = [[1, 2], [], []]
+    none = fuse_views(depths, None, cams, None, sources, **kw)
+    wide = fuse_views(depths, None, cams, None, sources, max_normal_error=30.0, **kw)
+    narrow = fuse_views(depths, None, cams, None, sources, max_normal_error=10.0, **kw)
+    assert none.stats["num_points"] >= 30   # a band along x = 0, every row
+    assert np.all(np.abs(none.points[:, 0]) < 0.2)
+    assert wide.stats["num_points"] == none.stats["num_points"]
+    assert narrow.stats["num_points"] == 0
+    with pytest.raises(ValueError, match="max_normal_error"):
+        fuse_views(depths, None, cams, None, sources, max_normal_error=-1.0, **kw)
+    # 180 deg or more is no check
+    assert fuse_views(depths, None, cams, None, sources, max_normal_error=180.0, **kw).stats == none.stats
 
 
 @pytest.mark.parametrize("low_in", ["all", "sources"])
@@ -388,12 +416,29 @@ def test_main_empty_result_writes_valid_ply(tmp_path):
 
 
 def test_presets_and_unknown_preset(tmp_path):
-    assert set(fuse.confs) >= {"fast", "default", "high"}
+    assert set(fuse.confs) >= {"fast", "default", "normals", "high"}
     assert fuse.confs["default"]["min_confidence"] == 0.8 and fuse.confs["default"]["min_views"] == 3
+    assert fuse.confs["default"]["max_normal_error"] is None      # the paper's rules: no normal check
+    assert fuse.confs["normals"]["max_normal_error"] == 10.0      # COLMAP's
     root = tmp_path / "ws"
     make_workspace(root, n=4)
     with pytest.raises(CiderError, match="unknown fusion preset"):
         fuse.main(root, "nope", progress=False)
+    # the normal check: fewer points; 0 turns the preset's check off; a new angle refuses the old result
+    root = tmp_path / "ws8"
+    make_workspace(root, n=8)
+    base = fuse.main(root, progress=False)
+    normals = fuse.main(root, "normals", progress=False)
+    assert not normals["skipped"] and normals["settings"]["max_normal_error"] == 10.0
+    assert normals["num_points"] < base["num_points"]
+    wide = fuse.main(root, "normals", max_normal_error=30, progress=False)
+    assert normals["num_points"] < wide["num_points"] < base["num_points"]
+    off = fuse.main(root, "normals", max_normal_error=0, progress=False)
+    assert off["settings"]["max_normal_error"] is None and off["num_points"] == base["num_points"]
+    assert fuse.main(root, "normals", max_normal_error=0, progress=False)["skipped"]
+    assert not fuse.main(root, max_normal_error=45, progress=False)["skipped"]
+    with pytest.raises(CiderError, match="max_normal_error"):
+        fuse.main(root, max_normal_error=-3, progress=False)
 
 
 # --- previews (cider_pipeline.preview) ---------------------------------------------------------

@@ -68,6 +68,7 @@ logger = logging.getLogger(__name__)
 EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
 _THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
 _BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
+_WHOLE_MAP_NORMALS = 0.2  # normals of the whole map when more than this share of its pixels is needed
 
 confs = {
     # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
@@ -199,17 +200,26 @@ class _Views:
         need[pixels] = True
         need &= ~self._have_normal  # computed by an earlier call
         self._have_normal |= need
-        for i, (depth, cam) in enumerate(zip(self._depths, self._cameras)):
+
+        def fill(i):  # independent per view: in threads (numpy releases the GIL)
+            depth, cam = self._depths[i], self._cameras[i]
             a, b = self.offset[i], self.offset[i + 1]
             flat = np.flatnonzero(need[a:b])
             if not flat.size:
-                continue
-            rows, cols = np.divmod(flat, depth.shape[1])
-            n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
-                                       pixels=(rows, cols)).astype(np.float64)
+                return
+            if flat.size > _WHOLE_MAP_NORMALS * depth.size:  # shifted slices beat gathers: the same values
+                n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True
+                                           ).reshape(-1, 3)[flat].astype(np.float64)
+            else:
+                rows, cols = np.divmod(flat, depth.shape[1])
+                n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                           pixels=(rows, cols)).astype(np.float64)
             R = cam.R
             for j in range(3):
                 self.normal[j, a + flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
+
+        with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+            list(pool.map(fill, range(len(self._depths))))
         return self.normal
 
 
@@ -360,47 +370,49 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     # pixels first, then the consistent source pixels in source order
     contrib_pix, contrib_pt, out_cnt, out_ref, per_view = [], [], [], [], []
     num_points = 0
-    for r in range(n):
-        H, W = depths[r].shape
-        a = V.offset[r]
-        valid_r = V.valid[a:a + H * W]
-        used_r = V.used[a:a + H * W]
-        flat_r = np.flatnonzero(valid_r & ~used_r)
-        already = int(np.count_nonzero(valid_r & used_r))
-        g_r = a + flat_r
-        N = len(flat_r)
-        src = [int(s) for s in sources[r]]
-        count = np.ones(N, np.int64)
-        if src and N:
-            geo = _SourceGeometry(V, proj, depths, src)
-            depth_r = depths[r].ravel()
-            # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
-            # every candidate's pairs lie in one block, by source: the order of the sums holds
-            step = max(256, _BLOCK // len(src))
-            found = [_consistent_pairs(V, geo, proj[r], flat_r[i:i + step], a, W, depth_r,
-                                       max_reproj_error, max_rel_depth_diff, min_cos_normal)
-                     for i in range(0, N, step)]
-            cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
-            g_s = np.concatenate([g for _, g in found])
-            count += np.bincount(cand, minlength=N)
-        else:
-            cand = g_s = np.zeros(0, np.int64)
-        keep = count >= min_views
-        nk = int(np.count_nonzero(keep))
-        rank = np.cumsum(keep) - 1  # candidate position -> kept position
-        kept = keep[cand]
-        g_src = g_s[kept]
-        contrib_pix += [g_r[keep], g_src]
-        contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
-        if dedup:
-            V.used[g_src] = True
-            V.used[g_r[keep]] = True
-        num_points += nk
-        out_cnt.append(count[keep].astype(np.int32))
-        out_ref.append(np.full(nk, r, np.int32))
-        per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
-        if progress is not None:
-            progress(r)
+    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+        for r in range(n):
+            H, W = depths[r].shape
+            a = V.offset[r]
+            valid_r = V.valid[a:a + H * W]
+            used_r = V.used[a:a + H * W]
+            flat_r = np.flatnonzero(valid_r & ~used_r)
+            already = int(np.count_nonzero(valid_r & used_r))
+            g_r = a + flat_r
+            N = len(flat_r)
+            src = [int(s) for s in sources[r]]
+            count = np.ones(N, np.int64)
+            if src and N:
+                geo = _SourceGeometry(V, proj, depths, src)
+                depth_r = depths[r].ravel()
+                # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
+                # every candidate's pairs lie in one block, by source: the order of the sums holds
+                # (independent: in threads, numpy releases the GIL; the results come back in order)
+                step = max(256, _BLOCK // len(src))
+                found = list(pool.map(lambda i: _consistent_pairs(
+                    V, geo, proj[r], flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
+                    min_cos_normal), range(0, N, step)))
+                cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
+                g_s = np.concatenate([g for _, g in found])
+                count += np.bincount(cand, minlength=N)
+            else:
+                cand = g_s = np.zeros(0, np.int64)
+            keep = count >= min_views
+            nk = int(np.count_nonzero(keep))
+            rank = np.cumsum(keep) - 1  # candidate position -> kept position
+            kept = keep[cand]
+            g_src = g_s[kept]
+            contrib_pix += [g_r[keep], g_src]
+            contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
+            if dedup:
+                V.used[g_src] = True
+                V.used[g_r[keep]] = True
+            num_points += nk
+            out_cnt.append(count[keep].astype(np.int32))
+            out_ref.append(np.full(nk, r, np.int32))
+            per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
+            if progress is not None:
+                progress(r)
 
     num_views = np.concatenate(out_cnt) if out_cnt else np.zeros(0, np.int32)
     ks, cnt = np.unique(num_views, return_counts=True)

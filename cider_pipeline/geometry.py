@@ -241,29 +241,35 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, edge_rel_depth: float |
     """
     depth = np.asarray(depth, dtype=np.float64)
     h, w = depth.shape
-    # x, y, z of every pixel, flat, padded by a border without depth: every pixel has four
-    # neighbours, at flat offsets +-1 (columns) and +-W (rows), and nothing wraps around
+    # x, y, z of every pixel, padded by a border without depth: every pixel has four neighbours
+    # and nothing wraps around.  The whole map reads them as shifted slices of the padded
+    # arrays, a subset of pixels by gathers at flat offsets +-1 (columns) and +-W (rows): the
+    # same arithmetic on the same values, so the same bytes (tests/test_geometry.py)
     W = w + 2
-    pad = [np.pad(c, 1).ravel() for c in np.moveaxis(depth_to_camera_points(depth, K), -1, 0)]
-    d_pad = pad[2]
+    pad2 = [np.pad(c, 1) for c in np.moveaxis(depth_to_camera_points(depth, K), -1, 0)]
     with np.errstate(invalid="ignore"):
-        valid_pad = np.isfinite(d_pad) & (d_pad > 0)
+        valid_pad = np.isfinite(pad2[2]) & (pad2[2] > 0)
     if pixels is None:
-        idx = (np.arange(1, h + 1)[:, None] * W + np.arange(1, w + 1)).ravel()
+        def at(a, step):  # the (h, w) values of the neighbours at flat offset `step`
+            dr, dc = (0, step) if abs(step) == 1 else (step // W, 0)
+            return a[1 + dr:h + 1 + dr, 1 + dc:w + 1 + dc]
     else:
         idx = (np.asarray(pixels[0], np.int64) + 1) * W + np.asarray(pixels[1], np.int64) + 1
-    P = [c[idx] for c in pad]
-    d0, valid = P[2], valid_pad[idx]
+        flat = {id(a): a.ravel() for a in (*pad2, valid_pad)}
+
+        def at(a, step):
+            return flat[id(a)][idx + step]
+    P = [at(c, 0) for c in pad2]
+    d0, valid = P[2], at(valid_pad, 0)
 
     def one_side(step):
         """Difference (3 arrays) to the neighbour at flat offset ``step``, and whether it is usable."""
-        j = idx + step
-        ok = valid_pad[j] & valid
+        ok = at(valid_pad, step) & valid
         if edge_rel_depth is not None:
             with np.errstate(invalid="ignore"):
-                ok &= np.abs(d_pad[j] - d0) <= edge_rel_depth * d0
+                ok &= np.abs(at(pad2[2], step) - d0) <= edge_rel_depth * d0
         sign = 1.0 if step > 0 else -1.0
-        return [(c[j] - p) * sign for c, p in zip(pad, P)], ok
+        return [(at(c, step) - p) * sign for c, p in zip(pad2, P)], ok
 
     def diff(step):
         fwd, ok_f = one_side(step)

@@ -68,7 +68,8 @@ logger = logging.getLogger(__name__)
 EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
 _THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
 _BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
-_WHOLE_MAP_NORMALS = 0.2  # normals of the whole map when more than this share of its pixels is needed
+_THREADED_BLOCKS = 4  # a reference's blocks are checked in threads when it has at least this many
+_THREADED_NORMALS = 32768  # normals of the views in threads when the views need this many on average
 
 confs = {
     # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
@@ -207,19 +208,19 @@ class _Views:
             flat = np.flatnonzero(need[a:b])
             if not flat.size:
                 return
-            if flat.size > _WHOLE_MAP_NORMALS * depth.size:  # shifted slices beat gathers: the same values
-                n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True
-                                           ).reshape(-1, 3)[flat].astype(np.float64)
-            else:
-                rows, cols = np.divmod(flat, depth.shape[1])
-                n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
-                                           pixels=(rows, cols)).astype(np.float64)
+            rows, cols = np.divmod(flat, depth.shape[1])
+            n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                       pixels=(rows, cols)).astype(np.float64)
             R = cam.R
             for j in range(3):
                 self.normal[j, a + flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
 
-        with ThreadPoolExecutor(max_workers=_THREADS) as pool:
-            list(pool.map(fill, range(len(self._depths))))
+        views = range(len(self._depths))
+        if np.count_nonzero(need) < _THREADED_NORMALS * len(views):  # small views: the GIL hand-over costs more
+            list(map(fill, views))
+        else:
+            with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+                list(pool.map(fill, views))
         return self.normal
 
 
@@ -387,12 +388,15 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                 depth_r = depths[r].ravel()
                 # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
                 # every candidate's pairs lie in one block, by source: the order of the sums holds
-                # (independent: in threads, numpy releases the GIL; the results come back in order)
+                # (independent: in threads where there are many, numpy releases the GIL; with a
+                # few short blocks the threads' handing over of the GIL costs more than it gains)
                 step = max(256, _BLOCK // len(src))
-                found = list(pool.map(lambda i: _consistent_pairs(
+                starts = range(0, N, step)
+                found = (pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
                     V, geo, proj[r], flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
-                    min_cos_normal), range(0, N, step)))
-                cand = np.concatenate([c + i for (c, _), i in zip(found, range(0, N, step))])
+                    min_cos_normal), starts)
+                found = list(found)
+                cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
                 g_s = np.concatenate([g for _, g in found])
                 count += np.bincount(cand, minlength=N)
             else:

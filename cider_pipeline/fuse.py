@@ -527,11 +527,9 @@ def _settings(conf: str, overrides: dict) -> dict:
         raise CiderError(str(e)) from None
     settings["dedup"] = bool(settings["dedup"])
     mne = settings["max_normal_error"]
+    if mne is not None and not float(mne) >= 0:
+        raise CiderError(f"max_normal_error must be an angle in degrees (0 turns the check off), got {mne}")
     settings["max_normal_error"] = None if mne is None or float(mne) == 0 else float(mne)  # 0: off
-    try:
-        _min_cos_normal(settings["max_normal_error"])
-    except ValueError as e:
-        raise CiderError(str(e)) from None
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
     return settings

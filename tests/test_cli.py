@@ -134,6 +134,15 @@ def test_depth_then_fuse_on_tiny_workspace_and_resume(tiny_workspace):
     code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2)
     assert code == 0, out
     assert (tiny_workspace / "fused.ply").exists()
+    first = (tiny_workspace / "fused.ply").read_bytes()
+    # the normal check: a bad angle is a one-line error that leaves the cloud alone; a good one refuses it
+    code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2, "--max-normal-error", -3)
+    assert code != 0 and "max_normal_error must be an angle" in out and "Traceback" not in out
+    assert (tiny_workspace / "fused.ply").read_bytes() == first
+    mtime = (tiny_workspace / "fused.ply").stat().st_mtime_ns
+    code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2, "--fuse-preset", "normals")
+    assert code == 0, out
+    assert (tiny_workspace / "fused.ply").stat().st_mtime_ns != mtime  # fused again, not skipped
 
 
 def test_console_script_reports_errors_without_traceback(tmp_path):

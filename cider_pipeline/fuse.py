@@ -646,8 +646,11 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         p = ws.depth_paths(root, v.index)
         inputs[f"{v.index:08d}"] = [file_fingerprint(p[k]) for k in ("depth", "conf", "cam")] + [
             file_fingerprint(v.image_path)]
+    # the record's settings leave out the normal check when it is off, as records did before the
+    # option existed: their clouds stay up to date
+    record_settings = {k: v for k, v in settings.items() if not (k == "max_normal_error" and v is None)}
     record = ws.read_record(root, "fuse")
-    if (not overwrite and record and output.exists() and record.get("settings") == settings
+    if (not overwrite and record and output.exists() and record.get("settings") == record_settings
             and record.get("inputs") == inputs and record.get("output") == str(output.resolve())
             and record.get("output_fingerprint") == file_fingerprint(output)):
         logger.info("fusion is up to date (%s); skipped", output)
@@ -706,7 +709,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         "skipped": False,
     }
     ws.write_record(root, "fuse", {
-        "settings": settings,
+        "settings": record_settings,
         "inputs": inputs,
         "output": str(output.resolve()),
         "output_fingerprint": file_fingerprint(output),

@@ -374,6 +374,9 @@ def test_main_writes_ply_and_resumes(tmp_path):
     assert np.all(cols[top, 0] > 3 * cols[top, 2]) and np.median(cols[top, 0]) > 200
     assert np.all(cols[bottom, 2] > 3 * cols[bottom, 0]) and np.median(cols[bottom, 2]) > 200
     assert ws.read_record(root, "fuse")["settings"]["min_views"] == 3
+    # without the normal check, the record's settings are those written before the option existed
+    assert "max_normal_error" not in ws.read_record(root, "fuse")["settings"]
+    assert s["settings"]["max_normal_error"] is None
 
     mtime = out.stat().st_mtime_ns
     again = fuse.main(root, progress=False)

@@ -106,6 +106,7 @@ def child(args) -> dict:
     """One measurement (runs in its own process)."""
     import torch
 
+    from cider_pipeline.depth import steady_malloc_for
     from cider_pipeline.model import CIDER, PRESETS, cost_volume, network
     from cider_pipeline.model.optimize import for_inference
 
@@ -128,6 +129,9 @@ def child(args) -> dict:
             torch.cuda.synchronize()
         return out
 
+    # what `cider depth` does before a large forward (unless measuring glibc's own behaviour)
+    steady = False if args.no_steady_malloc else steady_malloc_for(model.config, h // 4, w // 4,
+                                                                   args.num_depths, args.views)
     run(synthetic_input(160, 128, args.views), 16)          # warm-up: oneDNN primitives, allocator
     inp = synthetic_input(w, h, args.views)
     if dev.type == "cuda":
@@ -148,7 +152,7 @@ def child(args) -> dict:
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
            "conv_flops": flops, "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
            "plane_blocks": not args.no_plane_blocks, "plane_heads": not args.no_plane_heads,
-           "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_")}
+           "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_"), "steady_malloc": steady}
     res["forward_rss"] = res["peak_rss"] - base_rss
     if dev.type == "cuda":
         res["peak_gpu"] = torch.cuda.max_memory_allocated()
@@ -181,7 +185,7 @@ def run_child(model, size, D, args) -> dict:
     cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
            "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
            "--threads", str(args.threads)]
-    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads"):
+    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads", "no_steady_malloc"):
         if getattr(args, flag):
             cmd.append("--" + flag.replace("_", "-"))
     if args.depth_slab is not None:
@@ -398,6 +402,9 @@ def main(argv=None) -> None:
     a.add_argument("--fixed-mmap", action="store_true",
                    help="run the children with MALLOC_MMAP_THRESHOLD_=1048576 (glibc's threshold fixed at 1 MiB: "
                         "the same peak in every run; docs/BENCHMARKS.md)")
+    a.add_argument("--no-steady-malloc", action="store_true",
+                   help="leave glibc's mmap threshold to glibc even for large forwards (cider depth fixes it "
+                        "at 8 MiB above depth.STEADY_MALLOC_BYTES; the peak then varies from run to run)")
     a.add_argument("--out", default=None, help="JSON output path")
     c = sub.add_parser("_child")
     c.add_argument("--model")
@@ -411,6 +418,7 @@ def main(argv=None) -> None:
     c.add_argument("--no-plane-blocks", action="store_true")
     c.add_argument("--no-plane-heads", action="store_true")
     c.add_argument("--depth-slab", type=int, default=None)
+    c.add_argument("--no-steady-malloc", action="store_true")
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
     f.add_argument("workspace")
     f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")

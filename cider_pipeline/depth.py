@@ -212,6 +212,23 @@ def plan_network_tile(model, inp: NetworkInput, num_depths: int, max_memory: int
                          "lower --max-size or --num-depths, or raise --max-memory") from None
 
 
+#: A view whose forward is estimated above this many bytes runs with glibc's mmap threshold fixed
+#: (:func:`~cider_pipeline.utils.steady_malloc`): a steady peak at 1600x1200, the same speed there.
+#: Smaller views keep glibc's own threshold; fixed, the bundled example's depth stage was 17 % slower.
+STEADY_MALLOC_BYTES = 1 << 30
+
+
+def steady_malloc_for(config, h: int, w: int, num_depths: int, num_views: int) -> bool:
+    """:func:`~cider_pipeline.utils.steady_malloc` for a forward on an (h, w) feature map that is
+    estimated above :data:`STEADY_MALLOC_BYTES`; returns whether the threshold is fixed now."""
+    from .model.tiling import estimate_bytes
+    from .utils import steady_malloc
+
+    if estimate_bytes(config, h, w, num_depths, num_views) < STEADY_MALLOC_BYTES:
+        return False
+    return steady_malloc()
+
+
 def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device, tile: int | None = None):
     """Depth and confidence of the reference view; ``tile``: see :mod:`.model.tiling`."""
     args = (inp.images.to(device), inp.K.to(device), inp.R.to(device), inp.t.to(device),
@@ -417,6 +434,10 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     for v, srcs, key in bar:
         inp = prepare_input(views, v.index, srcs, c["max_size"], cache)
         tile = None
+        if method == "cider" and dev.type == "cpu":
+            _, N, _, Hp, Wp = inp.images.shape
+            if steady_malloc_for(model.config, Hp // 4, Wp // 4, c["num_depths"], N):
+                logger.debug("view %d: glibc's mmap threshold fixed (a large forward)", v.index)
         if method == "cider" and (dev.type == "cpu" or budget is not None):
             tile = plan_network_tile(model, inp, c["num_depths"], budget)
             if tile is not None:

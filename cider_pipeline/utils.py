@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -140,3 +142,32 @@ def import_pycolmap():
         if handler is not None:
             signal.signal(sig, handler)
     return pycolmap
+
+
+_STEADY_MALLOC = False
+
+
+def steady_malloc(threshold: int = 8 << 20) -> bool:
+    """Fix glibc malloc's mmap threshold at ``threshold`` bytes for the rest of the process.
+
+    By default glibc raises the threshold after a large block is freed (up to 32 MiB), so
+    later blocks up to that size come from the heap. Their freed holes stay resident, and the
+    peak RSS of a large forward then varies from run to run (CIDER at 1600x1200, D = 192:
+    2.4-3.4 GiB). With the threshold fixed, every block from ``threshold`` up is mapped on its
+    own and returned when freed (docs/BENCHMARKS.md). Returns whether it is in effect; False
+    where the C library is not glibc.
+    """
+    global _STEADY_MALLOC
+    if _STEADY_MALLOC:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        if not hasattr(libc, "gnu_get_libc_version"):  # musl and others: no such mallopt
+            return False
+        M_MMAP_THRESHOLD = -3
+        _STEADY_MALLOC = libc.mallopt(M_MMAP_THRESHOLD, int(threshold)) == 1
+    except (OSError, AttributeError):
+        return False
+    return _STEADY_MALLOC

@@ -1,4 +1,4 @@
-"""Atomic writes: the target appears whole or not at all, with ordinary permissions."""
+"""Utilities: atomic writes (the target appears whole or not at all, with ordinary permissions), steady_malloc."""
 import os
 
 import pytest
@@ -47,3 +47,28 @@ def test_match_by_name_pairs_exact_then_by_key_one_to_one():
     # keys are tried in turn: file name before stem
     name = (lambda s: Path(s).name, lambda s: Path(s).name)
     assert match_by_name(["d/a.png", "d/a.jpg"], ["a.jpg", "a.tif"], [name, (stem, stem)]) == {"d/a.jpg": "a.jpg", "d/a.png": "a.tif"}
+
+
+def test_steady_malloc_fixes_glibcs_threshold_once():
+    """In a fresh process: True on glibc (and again on a second call), False elsewhere."""
+    import platform
+    import subprocess
+    import sys
+
+    code = "from cider_pipeline.utils import steady_malloc; print(steady_malloc(), steady_malloc())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+    assert out == (["True", "True"] if glibc else ["False", "False"])
+
+
+def test_steady_malloc_only_for_large_forwards(monkeypatch):
+    from cider_pipeline import depth, utils
+    from cider_pipeline.model import PRESETS
+
+    calls = []
+    monkeypatch.setattr(utils, "steady_malloc", lambda: calls.append(1) or True)
+    cfg = PRESETS["cider"]
+    # the bundled example (640x480 -> 160x120 features) at D = 192: glibc's own threshold
+    assert depth.steady_malloc_for(cfg, 120, 160, 192, 5) is False and calls == []
+    # 1600x1200 at D = 192: fixed
+    assert depth.steady_malloc_for(cfg, 300, 400, 192, 5) is True and calls == [1]

@@ -71,54 +71,29 @@ _BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB
 _THREADED_BLOCKS = 4  # a reference's blocks are checked in threads when it has at least this many
 _THREADED_NORMALS = 32768  # normals of the views in threads when the views need this many on average
 
+#: MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
+_PAPER = {
+    "min_confidence": 0.8,
+    "max_rel_depth_diff": 0.01,
+    "max_reproj_error": 1.0,
+    "min_views": 3,
+    "num_sources": 10,
+    "min_source_score": MIN_RELATIVE_SCORE,
+    "dedup": True,
+    "max_normal_error": None,
+}
+
 confs = {
-    # MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
-    "default": {
-        "min_confidence": 0.8,
-        "max_rel_depth_diff": 0.01,
-        "max_reproj_error": 1.0,
-        "min_views": 3,
-        "num_sources": 10,
-        "min_source_score": MIN_RELATIVE_SCORE,
-        "dedup": True,
-        "max_normal_error": None,
-    },
+    "default": dict(_PAPER),
     # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
     # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
     # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
     # benchmark set (docs/BENCHMARKS.md, "Fusion against COLMAP's").
-    "normals": {
-        "min_confidence": 0.8,
-        "max_rel_depth_diff": 0.01,
-        "max_reproj_error": 1.0,
-        "min_views": 3,
-        "num_sources": 10,
-        "min_source_score": MIN_RELATIVE_SCORE,
-        "dedup": True,
-        "max_normal_error": 10.0,
-    },
+    "normals": {**_PAPER, "max_normal_error": 10.0},
     # Fewer source views checked per reference: about half the time of 'default'.
-    "fast": {
-        "min_confidence": 0.8,
-        "max_rel_depth_diff": 0.01,
-        "max_reproj_error": 1.0,
-        "min_views": 3,
-        "num_sources": 5,
-        "min_source_score": MIN_RELATIVE_SCORE,
-        "dedup": True,
-        "max_normal_error": None,
-    },
+    "fast": {**_PAPER, "num_sources": 5},
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
-    "high": {
-        "min_confidence": 0.9,
-        "max_rel_depth_diff": 0.005,
-        "max_reproj_error": 1.0,
-        "min_views": 3,
-        "num_sources": 10,
-        "min_source_score": MIN_RELATIVE_SCORE,
-        "dedup": True,
-        "max_normal_error": None,
-    },
+    "high": {**_PAPER, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
 }
 
 

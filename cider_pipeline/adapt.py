@@ -355,10 +355,8 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     if meta.get("random"):
         raise CiderError("adapt needs trained starting weights (no checkpoint is packaged; pass --checkpoint)")
     train_views, val_views = split_views(list(data.usable), c["val_fraction"])
-    settings = {**c, "seed": seed, "start": meta["fingerprint"], "train_views": train_views,
-                "val_views": val_views}
-    if not c["ema"]:  # off: the key of the runs before the option existed (they stay up to date)
-        del settings["ema"]
+    settings = ws.record_settings({**c, "seed": seed, "start": meta["fingerprint"], "train_views": train_views,
+                                   "val_views": val_views}, {"ema": 0.0})
     key = inputs_key(root, data, settings)
     adir = root / ADAPT_DIR
     out_path = adapted_weights_path(root)

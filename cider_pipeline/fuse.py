@@ -367,10 +367,9 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                 # few short blocks the threads' handing over of the GIL costs more than it gains)
                 step = max(256, _BLOCK // len(src))
                 starts = range(0, N, step)
-                found = (pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
+                found = list((pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
                     V, geo, proj[r], flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
-                    min_cos_normal), starts)
-                found = list(found)
+                    min_cos_normal), starts))
                 cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
                 g_s = np.concatenate([g for _, g in found])
                 count += np.bincount(cand, minlength=N)
@@ -621,9 +620,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         p = ws.depth_paths(root, v.index)
         inputs[f"{v.index:08d}"] = [file_fingerprint(p[k]) for k in ("depth", "conf", "cam")] + [
             file_fingerprint(v.image_path)]
-    # the record's settings leave out the normal check when it is off, as records did before the
-    # option existed: their clouds stay up to date
-    record_settings = {k: v for k, v in settings.items() if not (k == "max_normal_error" and v is None)}
+    record_settings = ws.record_settings(settings, {"max_normal_error": None})  # added in session 8
     record = ws.read_record(root, "fuse")
     if (not overwrite and record and output.exists() and record.get("settings") == record_settings
             and record.get("inputs") == inputs and record.get("output") == str(output.resolve())

@@ -255,10 +255,8 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, edge_rel_depth: float |
             return a[1 + dr:h + 1 + dr, 1 + dc:w + 1 + dc]
     else:
         idx = (np.asarray(pixels[0], np.int64) + 1) * W + np.asarray(pixels[1], np.int64) + 1
-        flat = {id(a): a.ravel() for a in (*pad2, valid_pad)}
-
-        def at(a, step):
-            return flat[id(a)][idx + step]
+        def at(a, step):  # (the padded arrays are contiguous: ravel is a view)
+            return a.ravel()[idx + step]
     P = [at(c, 0) for c in pad2]
     d0, valid = P[2], at(valid_pad, 0)
 

@@ -203,3 +203,10 @@ def read_record(root, stage: str) -> dict | None:
 
 def write_record(root, stage: str, record: dict) -> None:
     write_json(record_path(root, stage), record)
+
+
+def record_settings(settings: dict, added: dict) -> dict:
+    """``settings`` as a stage's record keeps them, so that records from before a setting existed
+    stay up to date: each key of ``added`` (a setting added later -> the value that gives the
+    earlier behaviour) is left out while it has that value."""
+    return {k: v for k, v in settings.items() if not (k in added and v == added[k])}

@@ -216,7 +216,8 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"), output=output, overwrite=overwrite,
+                     max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"),
+                     output=output, overwrite=overwrite,
                      masks=o.get("masks"))
 
 

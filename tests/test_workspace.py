@@ -31,3 +31,14 @@ def test_header_sizes_of_the_real_photos_are_the_decoded_ones():
     for p in photos:
         size = plain_image_size(p)
         assert size is None or size == read_image(p).shape[1::-1], p
+
+
+def test_record_settings_leave_out_later_settings_at_their_old_behaviour():
+    from cider_pipeline import workspace as ws_
+
+    s = {"a": 1, "ema": 0.0, "max_normal_error": None}
+    added = {"ema": 0.0, "max_normal_error": None}
+    assert ws_.record_settings(s, added) == {"a": 1}
+    assert ws_.record_settings({**s, "ema": 0.5, "max_normal_error": 10.0}, added) == \
+        {"a": 1, "ema": 0.5, "max_normal_error": 10.0}
+    assert s == {"a": 1, "ema": 0.0, "max_normal_error": None}   # the input is left as it was

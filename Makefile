@@ -9,8 +9,9 @@ EXAMPLE := examples/templeSparseRing/images
 .PHONY: install demo test test-fast clean
 
 # libusb-1.0 is the system library open3d needs; torch 2.13.0 is the CPU build (a bare
-# `torch` requirement would pull a multi-GB CUDA build).
-$(VENV)/.installed: pyproject.toml
+# `torch` requirement would pull a multi-GB CUDA build).  setup.py builds the optional compiled
+# fusion kernel (with the C compiler where there is one; fusion falls back to numpy otherwise).
+$(VENV)/.installed: pyproject.toml setup.py cider_pipeline/_fusekernel.c
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
 	  echo "installing the system library libusb-1.0 (needed by open3d)"; \
 	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; fi

@@ -54,6 +54,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from . import fusekernel
 from . import workspace as ws
 from .geometry import Camera, camera_from_mvsnet
 from .io import mvsnet
@@ -145,8 +146,13 @@ class _Views:
         total = int(self.offset[-1]) + 1  # + the sentinel
         self.sentinel = total - 1
         self.valid = np.zeros(total, bool)
-        self.X = np.zeros((3, total))
-        self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
+        if fusekernel.KERNEL is not None:  # the kernel's table: a pixel's point and normal side by side
+            self.XN = np.zeros((total, 6))
+            self.X, self.normal = self.XN[:, :3].T, self.XN[:, 3:].T  # (3, total) views of it
+        else:
+            self.XN = None
+            self.X = np.zeros((3, total))
+            self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
         self._have_normal = np.zeros(total, bool)
         self.used = np.zeros(total, bool)
         self._depths, self._cameras = depths, cameras
@@ -160,6 +166,9 @@ class _Views:
     def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
         a, b = self.offset[i], self.offset[i + 1]
         self.valid[a:b] = valid.ravel()
+        if self.XN is not None:
+            fusekernel.KERNEL.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, self.XN, int(a))
+            return
         rows, cols = np.nonzero(valid)
         flat = a + rows * depth.shape[1] + cols
         X = _backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
@@ -182,6 +191,9 @@ class _Views:
             a, b = self.offset[i], self.offset[i + 1]
             flat = np.flatnonzero(need[a:b])
             if not flat.size:
+                return
+            if self.XN is not None:
+                fusekernel.KERNEL.normals(depth, np.linalg.inv(cam.K), EDGE_REL_DEPTH, flat, cam.R, self.XN, int(a))
                 return
             rows, cols = np.divmod(flat, depth.shape[1])
             n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
@@ -209,6 +221,8 @@ class _SourceGeometry:
         self.W = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
         self.H = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
         self.offset = V.offset[src].astype(np.float64)[:, None]
+        self.P34 = np.ascontiguousarray(P, np.float64)  # the same, flat, for the compiled kernel
+        self.W1, self.H1, self.offset1 = (np.ascontiguousarray(a[:, 0]) for a in (self.W, self.H, self.offset))
 
 
 def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
@@ -218,14 +232,23 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
     pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
     positions in ``flat_r`` and global source pixels, ordered by source, then candidate.
     ``min_cos_normal``: also require this cosine between the two pixels' normals (``V.normal``
-    filled at every valid pixel)."""
+    filled at every valid pixel).  With the compiled kernel (:mod:`~cider_pipeline.fusekernel`),
+    the same pairs ordered by candidate, then source: each candidate's pairs in source order, as
+    here, so every sum over a point's pairs is the same."""
+    if V.XN is not None:
+        return fusekernel.KERNEL.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr,
+                                       flat_r, int(a), int(W), depth_r, max_reproj_error * max_reproj_error,
+                                       max_rel_depth_diff,
+                                       min_cos_normal)
     g_r = a + flat_r
     x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
     P = geo.P
+    # (one division per projection, and squared distances: the compiled kernel's arithmetic)
     with np.errstate(divide="ignore", invalid="ignore"):
         zs = P[2][0] * x + P[2][1] * y + P[2][2] * z + P[2][3]  # (m, n): depth in each source
-        us = np.floor((P[0][0] * x + P[0][1] * y + P[0][2] * z + P[0][3]) / zs)
-        vs = np.floor((P[1][0] * x + P[1][1] * y + P[1][2] * z + P[1][3]) / zs)
+        izs = 1.0 / zs
+        us = np.floor((P[0][0] * x + P[0][1] * y + P[0][2] * z + P[0][3]) * izs)
+        vs = np.floor((P[1][0] * x + P[1][1] * y + P[1][2] * z + P[1][3]) * izs)
         inside = (zs > 0) & (us >= 0) & (us < geo.W) & (vs >= 0) & (vs < geo.H)
     g_s = np.where(inside, vs * geo.W + us + geo.offset, V.sentinel).astype(np.int64).ravel()
     pair = np.flatnonzero(V.valid[g_s])  # pairs whose source pixel is valid, by source then candidate
@@ -236,10 +259,11 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
     f = flat_r[cand]
     with np.errstate(divide="ignore", invalid="ignore"):
         zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs + Pr[2, 3]
-        du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs + Pr[0, 3]) / zb - (f % W + 0.5)
-        dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) / zb - (f // W + 0.5)
+        izb = 1.0 / zb
+        du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs + Pr[0, 3]) * izb - (f % W + 0.5)
+        dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) * izb - (f // W + 0.5)
         d = depth_r[f].astype(np.float64)
-        good = (np.sqrt(du * du + dv * dv) < max_reproj_error) & (np.abs(zb - d) / d < max_rel_depth_diff)
+        good = (du * du + dv * dv < max_reproj_error * max_reproj_error) & (np.abs(zb - d) < max_rel_depth_diff * d)
     cand, g_s = cand[good], g_s[good]
     if min_cos_normal is not None:
         n, g_c = V.normal, a + flat_r[cand]
@@ -334,7 +358,7 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
     min_cos_normal = _min_cos_normal(max_normal_error)
-    depths = [np.asarray(d, dtype=np.float32) for d in depths]
+    depths = [np.ascontiguousarray(d, dtype=np.float32) for d in depths]
     valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
                         min_confidence, None if masks is None else masks[i]) for i in range(n)]
     V = _Views(depths, valid, cameras)
@@ -408,11 +432,16 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
         return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
 
-    points = (sums(V.X) / k).astype(np.float32)
-    sum_nrm = sums(V.normals_at(pix))
+    V.normals_at(pix)
+    color_table = _color_table(colors, depths, V.sentinel + 1)
+    if V.XN is not None:  # the same sums, in the same order, in one pass
+        sum_pos, sum_nrm, sum_col = fusekernel.KERNEL.point_sums(pt, pix, V.XN, color_table, num_points)
+    else:
+        sum_pos, sum_nrm, sum_col = sums(V.X), sums(V.normal), sums(color_table)
+    points = (sum_pos / k).astype(np.float32)
     norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
     normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-    col = np.clip(np.round(sums(_color_table(colors, depths, V.sentinel + 1)) / k), 0, 255).astype(np.uint8)
+    col = np.clip(np.round(sum_col / k), 0, 255).astype(np.uint8)
     return FusionResult(points, col, normals, num_views.astype(np.int32), stats, np.concatenate(out_ref))
 
 

@@ -1,0 +1,225 @@
+/* Compiled kernels of cider_pipeline.fuse: the per-pixel work of fusion without numpy's
+ * temporaries.  Built by setup.py as an optional extension and loaded with ctypes
+ * (cider_pipeline/fusekernel.py); ctypes releases the GIL, so views and blocks run in threads.
+ * No Python headers are needed.
+ *
+ * Each function is the numpy code it replaces, operation by operation and in the same order
+ * (sums left to right, no fused multiply-adds: built with -ffp-contract=off), so its results
+ * are the same as the numpy path's, bit for bit (tests/test_fusekernel.py):
+ *   cider_backproject       fuse._Views._fill (fuse._backproject)
+ *   cider_normals           geometry.normals_from_depth(..., fallback_to_ray=True, pixels=...)
+ *                           rotated to the world frame as in fuse._Views.normals_at
+ *   cider_consistent_pairs  fuse._consistent_pairs
+ *   cider_point_sums        the per-point sums at the end of fuse.fuse_views
+ *
+ * The table (fuse._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
+ * normal nx, ny, nz side by side (one cache line, where three plus three separate rows would
+ * cost six pages, and TLB misses, per gathered pixel); valid is (total) bool; pixel
+ * `total - 1` is the sentinel (never valid, XN = 0). */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#ifndef PREFETCH
+#define PREFETCH 16 /* pairs ahead */
+#endif
+
+#if defined(_WIN32)
+#define CIDER_EXPORT __declspec(dllexport)
+#else
+#define CIDER_EXPORT __attribute__((visibility("default")))
+#endif
+
+/* World points of the valid pixels of one view (H x W, starting at `a` in the tables):
+ * c_i = (Ki[i][0] u + Ki[i][1] v + Ki[i][2]) d - t_i, X_j = sum_i c_i R[i][j], at pixel centres
+ * (u, v) = (col + 0.5, row + 0.5).  Ki = K^-1 (3x3), R (3x3), t (3), row-major. */
+CIDER_EXPORT void cider_backproject(const float *depth, const uint8_t *valid, int64_t h, int64_t w,
+                                    const double *Ki, const double *R, const double *t,
+                                    double *XN, int64_t a)
+{
+    for (int64_t r = 0; r < h; r++) {
+        const double v = (double)r + 0.5;
+        for (int64_t col = 0; col < w; col++) {
+            const int64_t f = r * w + col;
+            if (!valid[f])
+                continue;
+            const double u = (double)col + 0.5, d = (double)depth[f];
+            double c[3];
+            for (int i = 0; i < 3; i++)
+                c[i] = (Ki[3 * i] * u + Ki[3 * i + 1] * v + Ki[3 * i + 2]) * d - t[i];
+            for (int j = 0; j < 3; j++)
+                XN[6 * (a + f) + j] = c[0] * R[j] + c[1] * R[3 + j] + c[2] * R[6 + j];
+        }
+    }
+}
+
+/* The camera-frame point of pixel (r, c) as geometry.depth_to_camera_points computes it, and
+ * whether it has a depth; outside the map: 0 and no depth (the padding of normals_from_depth). */
+static inline int point_at(const float *depth, int64_t h, int64_t w, const double *kin,
+                           int64_t r, int64_t c, double p[3])
+{
+    if (r < 0 || r >= h || c < 0 || c >= w) {
+        p[0] = p[1] = p[2] = 0.0;
+        return 0;
+    }
+    const double d = (double)depth[r * w + c], u = (double)c + 0.5, v = (double)r + 0.5;
+    p[0] = (kin[0] * u + kin[1] * v + kin[2]) * d;
+    p[1] = (kin[3] * v + kin[4]) * d;
+    p[2] = d;
+    return isfinite(d) && d > 0;
+}
+
+/* One direction of normals_from_depth's diff(): the difference to the neighbours at (dr, dc)
+ * and (-dr, -dc), central where both are usable, else one-sided; returns whether either is. */
+static inline int diff_at(const float *depth, int64_t h, int64_t w, const double *kin, double edge,
+                          int64_t r, int64_t c, int64_t dr, int64_t dc, const double p[3], int valid,
+                          double out[3])
+{
+    double qf[3], qb[3];
+    int ok_f = point_at(depth, h, w, kin, r + dr, c + dc, qf) & valid;
+    int ok_b = point_at(depth, h, w, kin, r - dr, c - dc, qb) & valid;
+    ok_f = ok_f && fabs(qf[2] - p[2]) <= edge * p[2];
+    ok_b = ok_b && fabs(qb[2] - p[2]) <= edge * p[2];
+    for (int i = 0; i < 3; i++) {
+        const double f = (qf[i] - p[i]) * 1.0, b = (qb[i] - p[i]) * -1.0;
+        out[i] = (ok_f && ok_b) ? f + b : (ok_f ? f : b);
+    }
+    return ok_f || ok_b;
+}
+
+/* Normals of the pixels `flat` (n flat indices) of one view, written to XN at a + flat in the
+ * world frame: normals_from_depth(depth, K, edge, fallback_to_ray=True) (central differences,
+ * one-sided at holes and across depth edges, facing the camera, else the ray toward it),
+ * rounded to float32 as it returns them, then n_w[j] = sum_i n[i] R[i][j].  kin = (Ki00, Ki01,
+ * Ki02, Ki11, Ki12) of K^-1. */
+CIDER_EXPORT void cider_normals(const float *depth, int64_t h, int64_t w, const double *kin, double edge,
+                                const int64_t *flat, int64_t n, const double *R,
+                                double *XN, int64_t a)
+{
+    for (int64_t k = 0; k < n; k++) {
+        const int64_t f = flat[k], r = f / w, c = f % w;
+        double p[3], ax[3], bx[3], nn[3];
+        const int valid = point_at(depth, h, w, kin, r, c, p);
+        const int okx = diff_at(depth, h, w, kin, edge, r, c, 0, 1, p, valid, ax);
+        const int oky = diff_at(depth, h, w, kin, edge, r, c, 1, 0, p, valid, bx);
+        nn[0] = ax[1] * bx[2] - ax[2] * bx[1];
+        nn[1] = ax[2] * bx[0] - ax[0] * bx[2];
+        nn[2] = ax[0] * bx[1] - ax[1] * bx[0];
+        const double norm = sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]);
+        const int ok = okx && oky && valid && norm > 1e-300;
+        const double div = norm > 1e-300 ? norm : 1e-300;
+        for (int i = 0; i < 3; i++)
+            nn[i] = ok ? nn[i] / div : 0.0;
+        if (nn[0] * p[0] + nn[1] * p[1] + nn[2] * p[2] > 0)
+            for (int i = 0; i < 3; i++)
+                nn[i] = -nn[i];
+        if (valid && !ok) {
+            double dist = sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]);
+            dist = dist > 1e-300 ? dist : 1e-300;
+            for (int i = 0; i < 3; i++)
+                nn[i] = -p[i] / dist;
+        }
+        float n32[3];
+        for (int i = 0; i < 3; i++)
+            n32[i] = valid ? (float)nn[i] : 0.0f;
+        for (int j = 0; j < 3; j++)
+            XN[6 * (a + f) + 3 + j] = (double)n32[0] * R[j] + (double)n32[1] * R[3 + j] + (double)n32[2] * R[6 + j];
+    }
+}
+
+/* The consistent (candidate, global source pixel) pairs of the reference candidates `flat_r`
+ * (n flat pixels of the reference, which starts at `a` and is W wide; depth_r its depth map),
+ * against m sources: P (m, 3, 4) row-major [K R | K t], Ws, Hs, offs (m).  Pr: the reference's
+ * [K R | K t].  With use_normal, the normals' cosine must also reach min_cos_normal.
+ *
+ * Ordered by source, then candidate, as the numpy path orders them.  The caller gives room for m * n of each; returns the number of pairs. */
+CIDER_EXPORT int64_t cider_consistent_pairs(
+    const double *XN, const uint8_t *valid, int64_t total, int64_t m, const double *P, const double *Ws, const double *Hs, const double *offs,
+    const double *Pr, const int64_t *flat_r, int64_t n, int64_t a, int64_t W,
+    const float *depth_r, double max_reproj_error_sq, double max_rel_depth_diff,
+    int use_normal, double min_cos_normal, int64_t *cand_out, int64_t *gs_out)
+{
+    const int64_t sentinel = total - 1;
+    /* the candidates' pixel centres and depths, once (not per source: an integer division) */
+    double *ur = malloc(3 * (size_t)(n > 0 ? n : 1) * sizeof(double));
+    int64_t *gs = malloc((size_t)(n > 0 ? n : 1) * sizeof(int64_t));
+    if (!ur || !gs) {
+        free(ur);
+        free(gs);
+        return -1;
+    }
+    double *vr = ur + n, *dr = ur + 2 * n;
+    for (int64_t c = 0; c < n; c++) {
+        ur[c] = (double)(flat_r[c] % W) + 0.5;
+        vr[c] = (double)(flat_r[c] / W) + 0.5;
+        dr[c] = (double)depth_r[flat_r[c]];
+    }
+    int64_t k = 0;
+    /* By source, then candidate: one source's pixels at a time stay in the cache.  Two passes
+     * per source: the source pixels first, then the checks, whose loads of those pixels (the
+     * cost of this function: random reads) are all known in advance and prefetched ahead.
+     * Branch-free: every pair is checked through to the end (projections outside the source
+     * read the sentinel) and the pairs are compacted by advancing k by the outcome. */
+    for (int64_t s = 0; s < m; s++) {
+        const double *p = P + 12 * s, w = Ws[s], h = Hs[s];
+        const int64_t wi = (int64_t)Ws[s], off = (int64_t)offs[s];
+        for (int64_t c = 0; c < n; c++) {
+            const double *q = XN + 6 * (a + flat_r[c]), x = q[0], y = q[1], z = q[2];
+            const double zs = p[8] * x + p[9] * y + p[10] * z + p[11], izs = 1.0 / zs;
+            const double us = (p[0] * x + p[1] * y + p[2] * z + p[3]) * izs;
+            const double vs = (p[4] * x + p[5] * y + p[6] * z + p[7]) * izs;
+            /* floor(us) in [0, W) is us in [0, W) (W whole), and there floor is the truncation */
+            const int inside = (zs > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h);
+            gs[c] = inside ? (int64_t)vs * wi + (int64_t)us + off : sentinel;
+        }
+        for (int64_t c = 0; c < n; c++) {
+#if defined(__GNUC__)
+            if (c + PREFETCH < n)
+                __builtin_prefetch(XN + 6 * gs[c + PREFETCH]);
+#endif
+            const int64_t g = gs[c];
+            const double *q = XN + 6 * (a + flat_r[c]), *o = XN + 6 * g, xs = o[0], ys = o[1], zt = o[2];
+            const double zb = Pr[8] * xs + Pr[9] * ys + Pr[10] * zt + Pr[11], izb = 1.0 / zb;
+            const double du = (Pr[0] * xs + Pr[1] * ys + Pr[2] * zt + Pr[3]) * izb - ur[c];
+            const double dv = (Pr[4] * xs + Pr[5] * ys + Pr[6] * zt + Pr[7]) * izb - vr[c];
+            const double d = dr[c];
+            int ok = valid[g] & (du * du + dv * dv < max_reproj_error_sq)
+                     & (fabs(zb - d) < max_rel_depth_diff * d);
+            if (use_normal)
+                ok &= q[3] * o[3] + q[4] * o[4] + q[5] * o[5] >= min_cos_normal;
+            cand_out[k] = c;
+            gs_out[k] = g;
+            k += ok;
+        }
+    }
+    free(gs);
+    free(ur);
+    return k;
+}
+
+/* Per point, the sums of its contributions' positions, normals and colours, in the order of
+ * the contributions (numpy's bincount with weights adds in that order too, so the sums are
+ * the same): contribution i adds pixel pix[i] to point pt[i].  colors: uint8, channel ch of
+ * pixel g at g * px_stride + ch * ch_stride.  sums: (P, 9) float64, zeroed by the caller:
+ * x, y, z, nx, ny, nz, r, g, b. */
+CIDER_EXPORT void cider_point_sums(const int64_t *pt, const int64_t *pix, int64_t n, const double *XN,
+                                   const uint8_t *colors, int64_t px_stride, int64_t ch_stride,
+                                   double *sums)
+{
+    for (int64_t i = 0; i < n; i++) {
+        const double *o = XN + 6 * pix[i];
+        const uint8_t *c = colors + pix[i] * px_stride;
+        double *out = sums + 9 * pt[i];
+        for (int j = 0; j < 6; j++)
+            out[j] += o[j];
+        for (int j = 0; j < 3; j++)
+            out[6 + j] += (double)c[j * ch_stride];
+    }
+}
+
+/* The interface's version: fusekernel.py refuses a build of another version (a stale build
+ * beside a changed source); raise it with any change of the functions' arguments or results. */
+CIDER_EXPORT int cider_fusekernel_version(void) { return 1; }
+
+/* Never imported as a module (ctypes loads it); the symbol only lets setuptools link it. */
+CIDER_EXPORT void *PyInit__fusekernel(void) { return 0; }

@@ -1,0 +1,121 @@
+"""The compiled fusion kernels (``_fusekernel.c``), loaded with ctypes, or None.
+
+``setup.py`` builds ``_fusekernel`` as an *optional* extension: where no C compiler is found
+the install still succeeds and :mod:`cider_pipeline.fuse` runs its numpy code, which gives the
+same bytes, only slower (``tests/test_fusekernel.py``).  ``CIDER_FUSION_KERNEL=0`` in the
+environment makes fusion use numpy even where the kernel is built.
+
+No numpy or Python objects cross the boundary: the functions take the arrays' data pointers
+(the arrays must be C-contiguous and of the dtypes named below), so ctypes releases the GIL
+for the call and the views and blocks of a fusion run in threads.
+"""
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import logging
+import os
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+_P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+VERSION = 1  # cider_fusekernel_version() of the source beside this file
+
+
+def _ptr(a: np.ndarray, dtype) -> int:
+    if a.dtype != dtype or not a.flags.c_contiguous:
+        raise TypeError(f"fusekernel: expected a C-contiguous {np.dtype(dtype)} array, got {a.dtype}")
+    return a.ctypes.data
+
+
+class Kernel:
+    """The functions of ``_fusekernel.c``, with numpy arrays in and out."""
+
+    def __init__(self, path: str):
+        lib = ctypes.CDLL(path)
+        self.path = path
+        lib.cider_fusekernel_version.restype = ctypes.c_int
+        version = lib.cider_fusekernel_version()
+        if version != VERSION:
+            raise OSError(f"version {version}, expected {VERSION}: a stale build; reinstall (pip install -e .)")
+        self._backproject = lib.cider_backproject
+        self._backproject.argtypes = [_P, _P, _I, _I, _P, _P, _P, _P, _I]
+        self._backproject.restype = None
+        self._normals = lib.cider_normals
+        self._normals.argtypes = [_P, _I, _I, _P, _F, _P, _I, _P, _P, _I]
+        self._normals.restype = None
+        self._pairs = lib.cider_consistent_pairs
+        self._pairs.argtypes = [_P, _P, _I, _I, _P, _P, _P, _P, _P, _P, _I, _I, _I, _P, _F, _F,
+                                ctypes.c_int, _F, _P, _P]
+        self._pairs.restype = _I
+        self._sums = lib.cider_point_sums
+        self._sums.argtypes = [_P, _P, _I, _P, _P, _I, _I, _P]
+        self._sums.restype = None
+
+    def backproject(self, depth: np.ndarray, valid: np.ndarray, Ki: np.ndarray, R: np.ndarray,
+                    t: np.ndarray, XN: np.ndarray, a: int) -> None:
+        """Writes the world points of ``depth``'s (float32 HxW) ``valid`` pixels into columns
+        0-2 of the (total, 6) float64 table ``XN`` at row ``a`` + flat pixel (``fuse._Views._fill``)."""
+        h, w = depth.shape
+        Ki, R, t = (np.ascontiguousarray(m, np.float64) for m in (Ki, R, t))
+        self._backproject(_ptr(depth, np.float32), _ptr(valid, np.bool_), h, w, _ptr(Ki, np.float64),
+                          _ptr(R, np.float64), _ptr(t, np.float64), _ptr(XN, np.float64), a)
+
+    def normals(self, depth: np.ndarray, Ki: np.ndarray, edge_rel_depth: float, flat: np.ndarray,
+                R: np.ndarray, XN: np.ndarray, a: int) -> None:
+        """Writes the world normals of ``depth``'s pixels ``flat`` (int64 flat indices) into columns
+        3-5 of the (total, 6) float64 table ``XN`` at rows ``a + flat``: ``normals_from_depth(depth, K,
+        edge_rel_depth, fallback_to_ray=True)`` there, rotated by ``R`` (world to camera)."""
+        h, w = depth.shape
+        kin = np.array([Ki[0, 0], Ki[0, 1], Ki[0, 2], Ki[1, 1], Ki[1, 2]], np.float64)
+        R = np.ascontiguousarray(R, np.float64)
+        self._normals(_ptr(depth, np.float32), h, w, _ptr(kin, np.float64), float(edge_rel_depth),
+                      _ptr(flat, np.int64), len(flat), _ptr(R, np.float64), _ptr(XN, np.float64), a)
+
+    def consistent_pairs(self, XN, valid, P, Ws, Hs, offs, Pr, flat_r, a, W, depth_r,
+                         max_reproj_error_sq, max_rel_depth_diff, min_cos_normal):
+        """``fuse._consistent_pairs`` (see there), ordered by candidate then source, from the
+        (total, 6) table ``XN``.  ``P`` (m, 3, 4), ``Ws``, ``Hs``, ``offs`` (m,) float64; the
+        reprojection threshold squared; the normals are read only with ``min_cos_normal``."""
+        m, n = len(Ws), len(flat_r)
+        cand, g_s = np.empty(m * n, np.int64), np.empty(m * n, np.int64)
+        k = self._pairs(_ptr(XN, np.float64), _ptr(valid, np.bool_), len(valid), m,
+                        _ptr(P, np.float64), _ptr(Ws, np.float64), _ptr(Hs, np.float64), _ptr(offs, np.float64),
+                        _ptr(Pr, np.float64), _ptr(flat_r, np.int64), n, a, W, _ptr(depth_r, np.float32),
+                        float(max_reproj_error_sq), float(max_rel_depth_diff), int(min_cos_normal is not None),
+                        -2.0 if min_cos_normal is None else float(min_cos_normal),
+                        cand.ctypes.data, g_s.ctypes.data)
+        if k < 0:
+            raise MemoryError("fusekernel: out of memory in the consistency check")
+        return cand[:k].copy(), g_s[:k].copy()
+
+    def point_sums(self, pt: np.ndarray, pix: np.ndarray, XN: np.ndarray, colors: np.ndarray, num_points: int):
+        """Per point, the sums of its contributions' positions, normals and colours (three
+        (P, 3) float64 arrays): contribution ``i`` adds pixel ``pix[i]`` (row of ``XN``, column
+        of the (3, total) uint8 ``colors``) to point ``pt[i]``, in order, as ``np.bincount`` does."""
+        if colors.dtype != np.uint8 or colors.ndim != 2 or colors.shape[0] != 3:
+            raise TypeError("fusekernel: colours must be a (3, total) uint8 table")
+        sums = np.zeros((num_points, 9))
+        self._sums(_ptr(pt, np.int64), _ptr(pix, np.int64), len(pt), _ptr(XN, np.float64), colors.ctypes.data,
+                   colors.strides[1], colors.strides[0], sums.ctypes.data)
+        return sums[:, 0:3], sums[:, 3:6], sums[:, 6:9]
+
+
+def load() -> Kernel | None:
+    """The built kernel, or None (not built, or ``CIDER_FUSION_KERNEL=0``)."""
+    if os.environ.get("CIDER_FUSION_KERNEL", "1").strip() in ("0", "no", "false", "off"):
+        return None
+    spec = importlib.util.find_spec("cider_pipeline._fusekernel")  # locates the file, imports nothing
+    if spec is None or not spec.origin:
+        logger.debug("the compiled fusion kernel is not built; fusion uses numpy")
+        return None
+    try:
+        return Kernel(spec.origin)
+    except (OSError, AttributeError) as e:  # a broken or foreign build: numpy gives the same result
+        logger.warning("the compiled fusion kernel %s does not load (%s); fusion uses numpy", spec.origin, e)
+        return None
+
+
+KERNEL = load()

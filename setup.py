@@ -8,7 +8,8 @@ import sys
 
 from setuptools import Extension, setup
 
-# -ffp-contract=off: no fused multiply-adds, so the kernel's arithmetic is numpy's, bit for bit
-flags = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-math-errno"]
+# -ffp-contract=off: no fused multiply-adds, so the kernel's arithmetic is numpy's, bit for bit;
+# -fno-math-errno and -fno-trapping-math change no value (they let the loops be vectorised)
+flags = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 setup(ext_modules=[Extension("cider_pipeline._fusekernel", ["cider_pipeline/_fusekernel.c"],
                              extra_compile_args=flags, optional=True)])

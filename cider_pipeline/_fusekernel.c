@@ -10,7 +10,9 @@
  *   cider_normals           geometry.normals_from_depth(..., fallback_to_ray=True, pixels=...)
  *                           rotated to the world frame as in fuse._Views.normals_at
  *   cider_consistent_pairs  fuse._consistent_pairs
+ *   cider_collect           a reference's counts, kept points and contributions in fuse.fuse_views
  *   cider_point_sums        the per-point sums at the end of fuse.fuse_views
+ *   cider_finish            the points, normals and colours from those sums
  *
  * The table (fuse._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
  * normal nx, ny, nz side by side (one cache line, where three plus three separate rows would
@@ -140,60 +142,78 @@ CIDER_EXPORT int64_t cider_consistent_pairs(
     int use_normal, double min_cos_normal, int64_t *cand_out, int64_t *gs_out)
 {
     const int64_t sentinel = total - 1;
-    /* the candidates' pixel centres and depths, once (not per source: an integer division) */
-    double *ur = malloc(3 * (size_t)(n > 0 ? n : 1) * sizeof(double));
-    int64_t *gs = malloc((size_t)(n > 0 ? n : 1) * sizeof(int64_t));
-    if (!ur || !gs) {
-        free(ur);
-        free(gs);
+    /* per candidate, once (not per source): its point, normal, pixel centre and depth, in
+     * contiguous arrays, so that the projection loop below has no indirect loads */
+    const int64_t nn = n > 0 ? n : 1;
+    double *buf = malloc(10 * (size_t)nn * sizeof(double));
+    int64_t *idx = malloc(2 * (size_t)nn * sizeof(int64_t));
+    if (!buf || !idx) {
+        free(buf);
+        free(idx);
         return -1;
     }
-    double *vr = ur + n, *dr = ur + 2 * n;
+    double *cx = buf, *cy = buf + nn, *cz = buf + 2 * nn, *ur = buf + 3 * nn, *vr = buf + 4 * nn,
+           *dr = buf + 5 * nn, *gd = buf + 6 * nn, *cn = buf + 7 * nn;  /* cn: 3 per candidate */
+    int64_t *gi = idx + nn;
     for (int64_t c = 0; c < n; c++) {
-        ur[c] = (double)(flat_r[c] % W) + 0.5;
-        vr[c] = (double)(flat_r[c] / W) + 0.5;
-        dr[c] = (double)depth_r[flat_r[c]];
+        const int64_t f = flat_r[c];
+        const double *q = XN + 6 * (a + f);
+        cx[c] = q[0], cy[c] = q[1], cz[c] = q[2];
+        cn[3 * c] = q[3], cn[3 * c + 1] = q[4], cn[3 * c + 2] = q[5];
+        ur[c] = (double)(f % W) + 0.5;
+        vr[c] = (double)(f / W) + 0.5;
+        dr[c] = (double)depth_r[f];
     }
     int64_t k = 0;
-    /* By source, then candidate: one source's pixels at a time stay in the cache.  Two passes
-     * per source: the source pixels first, then the checks, whose loads of those pixels (the
-     * cost of this function: random reads) are all known in advance and prefetched ahead.
-     * Branch-free: every pair is checked through to the end (projections outside the source
-     * read the sentinel) and the pairs are compacted by advancing k by the outcome. */
+    /* By source, then candidate: one source's pixels at a time stay in the cache.  Three passes
+     * per source: the projections (no indirect loads, so that the compiler can vectorise them),
+     * the pairs whose source pixel is valid, and the checks of those, whose loads of the source
+     * pixels (the cost of this function: random reads) are prefetched ahead.  Branch-free: the
+     * pairs are compacted by advancing a count by the outcome. */
     for (int64_t s = 0; s < m; s++) {
-        const double *p = P + 12 * s, w = Ws[s], h = Hs[s];
-        const int64_t wi = (int64_t)Ws[s], off = (int64_t)offs[s];
+        const double *p = P + 12 * s, w = Ws[s], h = Hs[s], off = offs[s], sen = (double)sentinel;
         for (int64_t c = 0; c < n; c++) {
-            const double *q = XN + 6 * (a + flat_r[c]), x = q[0], y = q[1], z = q[2];
+            const double x = cx[c], y = cy[c], z = cz[c];
             const double zs = p[8] * x + p[9] * y + p[10] * z + p[11], izs = 1.0 / zs;
             const double us = (p[0] * x + p[1] * y + p[2] * z + p[3]) * izs;
             const double vs = (p[4] * x + p[5] * y + p[6] * z + p[7]) * izs;
-            /* floor(us) in [0, W) is us in [0, W) (W whole), and there floor is the truncation */
+            /* floor(us) in [0, W) is us in [0, W) (W whole), and there floor is the truncation;
+             * clamped first, so that the conversion to int32 is defined everywhere (NaN: -1) */
             const int inside = (zs > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h);
-            gs[c] = inside ? (int64_t)vs * wi + (int64_t)us + off : sentinel;
+            double uc = us > -1.0 ? us : -1.0, vc = vs > -1.0 ? vs : -1.0;
+            uc = uc < w ? uc : w;
+            vc = vc < h ? vc : h;
+            const double flat_s = (double)(int32_t)vc * w + (double)(int32_t)uc + off;
+            gd[c] = inside ? flat_s : sen;
         }
+        int64_t k1 = 0;
         for (int64_t c = 0; c < n; c++) {
+            const int64_t g = (int64_t)gd[c];
+            idx[k1] = c;
+            gi[k1] = g;
+            k1 += valid[g];
+        }
+        for (int64_t i = 0; i < k1; i++) {
 #if defined(__GNUC__)
-            if (c + PREFETCH < n)
-                __builtin_prefetch(XN + 6 * gs[c + PREFETCH]);
+            if (i + PREFETCH < k1)
+                __builtin_prefetch(XN + 6 * gi[i + PREFETCH]);
 #endif
-            const int64_t g = gs[c];
-            const double *q = XN + 6 * (a + flat_r[c]), *o = XN + 6 * g, xs = o[0], ys = o[1], zt = o[2];
+            const int64_t c = idx[i], g = gi[i];
+            const double *o = XN + 6 * g, xs = o[0], ys = o[1], zt = o[2];
             const double zb = Pr[8] * xs + Pr[9] * ys + Pr[10] * zt + Pr[11], izb = 1.0 / zb;
             const double du = (Pr[0] * xs + Pr[1] * ys + Pr[2] * zt + Pr[3]) * izb - ur[c];
             const double dv = (Pr[4] * xs + Pr[5] * ys + Pr[6] * zt + Pr[7]) * izb - vr[c];
             const double d = dr[c];
-            int ok = valid[g] & (du * du + dv * dv < max_reproj_error_sq)
-                     & (fabs(zb - d) < max_rel_depth_diff * d);
+            int ok = (du * du + dv * dv < max_reproj_error_sq) & (fabs(zb - d) < max_rel_depth_diff * d);
             if (use_normal)
-                ok &= q[3] * o[3] + q[4] * o[4] + q[5] * o[5] >= min_cos_normal;
+                ok &= cn[3 * c] * o[3] + cn[3 * c + 1] * o[4] + cn[3 * c + 2] * o[5] >= min_cos_normal;
             cand_out[k] = c;
             gs_out[k] = g;
             k += ok;
         }
     }
-    free(gs);
-    free(ur);
+    free(buf);
+    free(idx);
     return k;
 }
 
@@ -217,9 +237,73 @@ CIDER_EXPORT void cider_point_sums(const int64_t *pt, const int64_t *pix, int64_
     }
 }
 
+/* One reference's bookkeeping after the check (the numpy code of fuse.fuse_views): its N
+ * candidates' counts (1 + their consistent pairs), the kept ones (count >= min_views) ranked
+ * in order, and their contributions: the kept candidates' pixels g_r first, then the kept pairs'
+ * source pixels in the pairs' order, each with its point (pt_base + rank).  With dedup, every
+ * contributing pixel is marked used.  counts_out: the kept candidates' counts (room for N);
+ * pix_out, pt_out: room for N + npairs each; rank: scratch for N.  Returns the number of
+ * contributions; *nk the number of kept candidates. */
+CIDER_EXPORT int64_t cider_collect(const int64_t *cand, const int64_t *g_s, int64_t npairs, int64_t N,
+                                   const int64_t *g_r, int64_t min_views, int64_t pt_base, int dedup,
+                                   uint8_t *used, int64_t *rank, int32_t *counts_out,
+                                   int64_t *pix_out, int64_t *pt_out, int64_t *nk)
+{
+    for (int64_t c = 0; c < N; c++)
+        rank[c] = 1;
+    for (int64_t i = 0; i < npairs; i++)
+        rank[cand[i]]++;
+    int64_t kept = 0, j = 0;
+    for (int64_t c = 0; c < N; c++) {
+        const int64_t count = rank[c];
+        if (count >= min_views) {
+            counts_out[kept] = (int32_t)count;
+            pix_out[j] = g_r[c];
+            pt_out[j++] = pt_base + kept;
+            rank[c] = kept++;
+        } else {
+            rank[c] = -1;
+        }
+    }
+    for (int64_t i = 0; i < npairs; i++) {
+        const int64_t r = rank[cand[i]];
+        if (r >= 0) {
+            pix_out[j] = g_s[i];
+            pt_out[j++] = pt_base + r;
+        }
+    }
+    if (dedup)
+        for (int64_t i = 0; i < j; i++)
+            used[pix_out[i]] = 1;
+    *nk = kept;
+    return j;
+}
+
+/* The fused points from their sums (cider_point_sums) and counts, as fuse.fuse_views computes
+ * them: the mean position and colour (rounded half to even, clipped to 0-255) and the
+ * normalised normal sum, in float32 / uint8. */
+CIDER_EXPORT void cider_finish(const double *sums, const int32_t *counts, int64_t P,
+                               float *points, float *normals, uint8_t *colors)
+{
+    for (int64_t i = 0; i < P; i++) {
+        const double *s = sums + 9 * i, k = (double)counts[i];
+        for (int j = 0; j < 3; j++)
+            points[3 * i + j] = (float)(s[j] / k);
+        double norm = sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5]);
+        norm = norm > 0 ? norm : 1.0;
+        for (int j = 0; j < 3; j++)
+            normals[3 * i + j] = (float)(s[3 + j] / norm);
+        for (int j = 0; j < 3; j++) {
+            double c = rint(s[6 + j] / k);
+            c = c < 0 ? 0 : (c > 255 ? 255 : c);
+            colors[3 * i + j] = (uint8_t)c;
+        }
+    }
+}
+
 /* The interface's version: fusekernel.py refuses a build of another version (a stale build
  * beside a changed source); raise it with any change of the functions' arguments or results. */
-CIDER_EXPORT int cider_fusekernel_version(void) { return 1; }
+CIDER_EXPORT int cider_fusekernel_version(void) { return 2; }
 
 /* Never imported as a module (ctypes loads it); the symbol only lets setuptools link it. */
 CIDER_EXPORT void *PyInit__fusekernel(void) { return 0; }

@@ -381,7 +381,6 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
             g_r = a + flat_r
             N = len(flat_r)
             src = [int(s) for s in sources[r]]
-            count = np.ones(N, np.int64)
             if src and N:
                 geo = _SourceGeometry(V, proj, depths, src)
                 depth_r = depths[r].ravel()
@@ -396,21 +395,29 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                     min_cos_normal), starts))
                 cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
                 g_s = np.concatenate([g for _, g in found])
-                count += np.bincount(cand, minlength=N)
             else:
                 cand = g_s = np.zeros(0, np.int64)
-            keep = count >= min_views
-            nk = int(np.count_nonzero(keep))
-            rank = np.cumsum(keep) - 1  # candidate position -> kept position
-            kept = keep[cand]
-            g_src = g_s[kept]
-            contrib_pix += [g_r[keep], g_src]
-            contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
-            if dedup:
-                V.used[g_src] = True
-                V.used[g_r[keep]] = True
+            if V.XN is not None:  # the same, in one pass
+                kept_count, pix_r, pt_r = fusekernel.KERNEL.collect(cand, g_s, N, g_r, min_views, num_points, dedup,
+                                                                    V.used)
+                contrib_pix.append(pix_r)
+                contrib_pt.append(pt_r)
+                out_cnt.append(kept_count)
+                nk = len(kept_count)
+            else:
+                count = 1 + np.bincount(cand, minlength=N)  # the reference and its consistent pairs
+                keep = count >= min_views
+                nk = int(np.count_nonzero(keep))
+                rank = np.cumsum(keep) - 1  # candidate position -> kept position
+                kept = keep[cand]
+                g_src = g_s[kept]
+                contrib_pix += [g_r[keep], g_src]
+                contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
+                if dedup:
+                    V.used[g_src] = True
+                    V.used[g_r[keep]] = True
+                out_cnt.append(count[keep].astype(np.int32))
             num_points += nk
-            out_cnt.append(count[keep].astype(np.int32))
             out_ref.append(np.full(nk, r, np.int32))
             per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
             if progress is not None:
@@ -434,15 +441,17 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 
     V.normals_at(pix)
     color_table = _color_table(colors, depths, V.sentinel + 1)
-    if V.XN is not None:  # the same sums, in the same order, in one pass
-        sum_pos, sum_nrm, sum_col = fusekernel.KERNEL.point_sums(pt, pix, V.XN, color_table, num_points)
+    num_views = num_views.astype(np.int32)
+    if V.XN is not None:  # the same sums in the same order, and the same arithmetic, in C
+        kernel = fusekernel.KERNEL
+        points, normals, col = kernel.finish(kernel.point_sums(pt, pix, V.XN, color_table, num_points), num_views)
     else:
-        sum_pos, sum_nrm, sum_col = sums(V.X), sums(V.normal), sums(color_table)
-    points = (sum_pos / k).astype(np.float32)
-    norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
-    normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-    col = np.clip(np.round(sum_col / k), 0, 255).astype(np.uint8)
-    return FusionResult(points, col, normals, num_views.astype(np.int32), stats, np.concatenate(out_ref))
+        sum_nrm = sums(V.normal)
+        points = (sums(V.X) / k).astype(np.float32)
+        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+        normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        col = np.clip(np.round(sums(color_table) / k), 0, 255).astype(np.uint8)
+    return FusionResult(points, col, normals, num_views, stats, np.concatenate(out_ref))
 
 
 # --- the stage ------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-VERSION = 1  # cider_fusekernel_version() of the source beside this file
+VERSION = 2  # cider_fusekernel_version() of the source beside this file
 
 
 def _ptr(a: np.ndarray, dtype) -> int:
@@ -53,6 +53,12 @@ class Kernel:
         self._sums = lib.cider_point_sums
         self._sums.argtypes = [_P, _P, _I, _P, _P, _I, _I, _P]
         self._sums.restype = None
+        self._collect = lib.cider_collect
+        self._collect.argtypes = [_P, _P, _I, _I, _P, _I, _I, ctypes.c_int, _P, _P, _P, _P, _P, _P]
+        self._collect.restype = _I
+        self._finish = lib.cider_finish
+        self._finish.argtypes = [_P, _P, _I, _P, _P, _P]
+        self._finish.restype = None
 
     def backproject(self, depth: np.ndarray, valid: np.ndarray, Ki: np.ndarray, R: np.ndarray,
                     t: np.ndarray, XN: np.ndarray, a: int) -> None:
@@ -92,15 +98,40 @@ class Kernel:
         return cand[:k].copy(), g_s[:k].copy()
 
     def point_sums(self, pt: np.ndarray, pix: np.ndarray, XN: np.ndarray, colors: np.ndarray, num_points: int):
-        """Per point, the sums of its contributions' positions, normals and colours (three
-        (P, 3) float64 arrays): contribution ``i`` adds pixel ``pix[i]`` (row of ``XN``, column
+        """Per point, the sums of its contributions' positions, normals and colours ((P, 9)
+        float64: x, y, z, nx, ny, nz, r, g, b): contribution ``i`` adds pixel ``pix[i]`` (row of ``XN``, column
         of the (3, total) uint8 ``colors``) to point ``pt[i]``, in order, as ``np.bincount`` does."""
         if colors.dtype != np.uint8 or colors.ndim != 2 or colors.shape[0] != 3:
             raise TypeError("fusekernel: colours must be a (3, total) uint8 table")
         sums = np.zeros((num_points, 9))
         self._sums(_ptr(pt, np.int64), _ptr(pix, np.int64), len(pt), _ptr(XN, np.float64), colors.ctypes.data,
                    colors.strides[1], colors.strides[0], sums.ctypes.data)
-        return sums[:, 0:3], sums[:, 3:6], sums[:, 6:9]
+        return sums
+
+    def collect(self, cand: np.ndarray, g_s: np.ndarray, N: int, g_r: np.ndarray, min_views: int,
+                pt_base: int, dedup: bool, used: np.ndarray):
+        """One reference's bookkeeping (see ``cider_collect``): the kept candidates' counts
+        (int32), and the contributions' pixels and points (int64), the kept reference pixels
+        first; marks the contributing pixels in ``used`` (bool, in place) with ``dedup``."""
+        npairs = len(cand)
+        rank = np.empty(max(N, 1), np.int64)
+        counts = np.empty(max(N, 1), np.int32)
+        pix, pt = np.empty(N + npairs, np.int64), np.empty(N + npairs, np.int64)
+        nk = ctypes.c_int64()
+        j = self._collect(_ptr(cand, np.int64), _ptr(g_s, np.int64), npairs, N, _ptr(g_r, np.int64),
+                          int(min_views), int(pt_base), int(bool(dedup)), _ptr(used, np.bool_), rank.ctypes.data,
+                          counts.ctypes.data, pix.ctypes.data, pt.ctypes.data, ctypes.byref(nk))
+        return counts[:nk.value].copy(), pix[:j].copy(), pt[:j].copy()
+
+    def finish(self, sums: np.ndarray, counts: np.ndarray):
+        """Points (float32), normals (float32) and colours (uint8), each (P, 3), from the
+        (P, 9) sums of :meth:`point_sums` and the int32 counts."""
+        P = len(counts)
+        points, normals = np.empty((P, 3), np.float32), np.empty((P, 3), np.float32)
+        colors = np.empty((P, 3), np.uint8)
+        self._finish(_ptr(sums, np.float64), _ptr(counts, np.int32), P, points.ctypes.data, normals.ctypes.data,
+                     colors.ctypes.data)
+        return points, normals, colors
 
 
 def load() -> Kernel | None:

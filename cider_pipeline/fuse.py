@@ -39,6 +39,10 @@ camera that measured it; where neither side exists, the unit vector toward the c
 marked used and is not taken as a reference pixel later, so a surface seen by n views is not
 emitted n times.  Used pixels remain valid *evidence* for later references.  The result depends
 on the order of the views and is deterministic.
+
+The per-pixel work (back-projection, normals, the consistency check, each reference's
+bookkeeping, the points' sums) runs in a small compiled kernel where the install built it
+(:mod:`cider_pipeline.fusekernel`, about 2.5x faster), in numpy otherwise: the same bytes either way.
 """
 from __future__ import annotations
 
@@ -146,7 +150,8 @@ class _Views:
         total = int(self.offset[-1]) + 1  # + the sentinel
         self.sentinel = total - 1
         self.valid = np.zeros(total, bool)
-        if fusekernel.KERNEL is not None:  # the kernel's table: a pixel's point and normal side by side
+        self.kernel = fusekernel.KERNEL  # the compiled kernel, or None: numpy
+        if self.kernel is not None:  # the kernel's table: a pixel's point and normal side by side
             self.XN = np.zeros((total, 6))
             self.X, self.normal = self.XN[:, :3].T, self.XN[:, 3:].T  # (3, total) views of it
         else:
@@ -166,8 +171,8 @@ class _Views:
     def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
         a, b = self.offset[i], self.offset[i + 1]
         self.valid[a:b] = valid.ravel()
-        if self.XN is not None:
-            fusekernel.KERNEL.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, self.XN, int(a))
+        if self.kernel is not None:
+            self.kernel.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, self.XN, int(a))
             return
         rows, cols = np.nonzero(valid)
         flat = a + rows * depth.shape[1] + cols
@@ -192,8 +197,8 @@ class _Views:
             flat = np.flatnonzero(need[a:b])
             if not flat.size:
                 return
-            if self.XN is not None:
-                fusekernel.KERNEL.normals(depth, np.linalg.inv(cam.K), EDGE_REL_DEPTH, flat, cam.R, self.XN, int(a))
+            if self.kernel is not None:
+                self.kernel.normals(depth, np.linalg.inv(cam.K), EDGE_REL_DEPTH, flat, cam.R, self.XN, int(a))
                 return
             rows, cols = np.divmod(flat, depth.shape[1])
             n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
@@ -235,8 +240,8 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
     filled at every valid pixel).  With the compiled kernel (:mod:`~cider_pipeline.fusekernel`),
     the same pairs ordered by candidate, then source: each candidate's pairs in source order, as
     here, so every sum over a point's pairs is the same."""
-    if V.XN is not None:
-        return fusekernel.KERNEL.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr,
+    if V.kernel is not None:
+        return V.kernel.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr,
                                        flat_r, int(a), int(W), depth_r, max_reproj_error * max_reproj_error,
                                        max_rel_depth_diff,
                                        min_cos_normal)
@@ -397,9 +402,8 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                 g_s = np.concatenate([g for _, g in found])
             else:
                 cand = g_s = np.zeros(0, np.int64)
-            if V.XN is not None:  # the same, in one pass
-                kept_count, pix_r, pt_r = fusekernel.KERNEL.collect(cand, g_s, N, g_r, min_views, num_points, dedup,
-                                                                    V.used)
+            if V.kernel is not None:  # the same, in one pass
+                kept_count, pix_r, pt_r = V.kernel.collect(cand, g_s, N, g_r, min_views, num_points, dedup, V.used)
                 contrib_pix.append(pix_r)
                 contrib_pt.append(pt_r)
                 out_cnt.append(kept_count)
@@ -442,9 +446,9 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
     V.normals_at(pix)
     color_table = _color_table(colors, depths, V.sentinel + 1)
     num_views = num_views.astype(np.int32)
-    if V.XN is not None:  # the same sums in the same order, and the same arithmetic, in C
-        kernel = fusekernel.KERNEL
-        points, normals, col = kernel.finish(kernel.point_sums(pt, pix, V.XN, color_table, num_points), num_views)
+    if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
+        points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, color_table, num_points),
+                                               num_views)
     else:
         sum_nrm = sums(V.normal)
         points = (sums(V.X) / k).astype(np.float32)

@@ -155,8 +155,6 @@ def test_consistent_pairs_equal_numpys():
     flat_r = np.flatnonzero(valid[0])
     args = (V, geo, proj[0], flat_r, 0, 64, depths[0].ravel(), 1.0, 0.01, np.cos(np.radians(10)))
     cand, g_s = fuse._consistent_pairs(*args)
-    XN = V.XN
-    V.XN = None  # the numpy path, on the same tables
+    V.kernel = None  # the numpy path, on the same tables
     cand_np, g_np = fuse._consistent_pairs(*args)
-    V.XN = XN
     assert len(cand) > 1000 and np.array_equal(cand, cand_np) and np.array_equal(g_s, g_np)

@@ -260,7 +260,7 @@ def fusion(args) -> dict:
     """Our fuser against pycolmap.stereo_fusion on the same workspace's depth maps."""
     import pycolmap
 
-    from cider_pipeline import fuse
+    from cider_pipeline import fuse, fusekernel
 
     ws = Path(args.workspace)
     ours_ply = Path(args.out_dir) / "ours.ply"
@@ -283,7 +283,8 @@ def fusion(args) -> dict:
     t_ours, t_colmap = min(times["ours"]), min(times["colmap"])
     res = {"workspace": str(ws), "repeats": len(times["ours"]), "preset": args.preset,
            "ours": {"seconds": t_ours, "first_seconds": times["ours"][0], "all_seconds": times["ours"],
-                    "points": s["num_points"]},
+                    "points": s["num_points"],
+                    "compiled_kernel": fusekernel.KERNEL is not None},  # CIDER_FUSION_KERNEL=0: numpy
            "colmap": {"seconds": t_colmap, "first_seconds": times["colmap"][0], "all_seconds": times["colmap"],
                       "points": rec.num_points3D(),
                       "options": {"min_num_pixels": o.min_num_pixels, "max_reproj_error": o.max_reproj_error,
@@ -419,7 +420,8 @@ def main(argv=None) -> None:
     c.add_argument("--no-plane-heads", action="store_true")
     c.add_argument("--depth-slab", type=int, default=None)
     c.add_argument("--no-steady-malloc", action="store_true")
-    f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace")
+    f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace "
+                                      "(CIDER_FUSION_KERNEL=0 in the environment: our numpy path)")
     f.add_argument("workspace")
     f.add_argument("--gt", default=None, help="GT cameras for `cider eval cloud`")
     f.add_argument("--images", default=None)

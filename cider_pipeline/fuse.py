@@ -42,7 +42,7 @@ on the order of the views and is deterministic.
 
 The per-pixel work (back-projection, normals, the consistency check, each reference's
 bookkeeping, the points' sums) runs in a small compiled kernel where the install built it
-(:mod:`cider_pipeline.fusekernel`, about 2.5x faster), in numpy otherwise: the same bytes either way.
+(:mod:`cider_pipeline.fusekernel`, 2-3x faster), in numpy otherwise: the same bytes either way.
 """
 from __future__ import annotations
 

@@ -1,8 +1,12 @@
-"""Builds the optional compiled fusion kernel; everything else is in pyproject.toml.
+"""Builds the optional compiled kernels; everything else is in pyproject.toml.
+
+- ``cider_pipeline/_fusekernel.c``: fusion's per-pixel work (cider_pipeline/fusekernel.py);
+- ``cider_pipeline/model/_agckernel.c``: the AGC cost volume of CPU inference
+  (cider_pipeline/model/agckernel.py).
 
 ``optional=True``: without a working C compiler the install still succeeds (setuptools warns)
-and fusion runs its numpy code, which gives the same result (cider_pipeline/fusekernel.py).
-The kernel is loaded with ctypes, so it needs no Python headers.
+and the numpy / torch code runs instead, with the same results (cider_pipeline/ckernel.py).
+The kernels are loaded with ctypes, so they need no Python headers.
 """
 import sys
 
@@ -11,5 +15,6 @@ from setuptools import Extension, setup
 # -ffp-contract=off: no fused multiply-adds, so the kernel's arithmetic is numpy's, bit for bit;
 # -fno-math-errno and -fno-trapping-math change no value (they let the loops be vectorised)
 flags = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
-setup(ext_modules=[Extension("cider_pipeline._fusekernel", ["cider_pipeline/_fusekernel.c"],
-                             extra_compile_args=flags, optional=True)])
+setup(ext_modules=[Extension(name, [source], extra_compile_args=flags, optional=True) for name, source in (
+    ("cider_pipeline._fusekernel", "cider_pipeline/_fusekernel.c"),
+    ("cider_pipeline.model._agckernel", "cider_pipeline/model/_agckernel.c"))])

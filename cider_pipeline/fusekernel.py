@@ -1,27 +1,26 @@
 """The compiled fusion kernels (``_fusekernel.c``), loaded with ctypes, or None.
 
-``setup.py`` builds ``_fusekernel`` as an *optional* extension: where no C compiler is found
-the install still succeeds and :mod:`cider_pipeline.fuse` runs its numpy code, which gives the
-same bytes, only slower (``tests/test_fusekernel.py``).  ``CIDER_FUSION_KERNEL=0`` in the
-environment makes fusion use numpy even where the kernel is built.
+``setup.py`` builds ``_fusekernel`` as an optional extension (:mod:`cider_pipeline.ckernel`):
+where no C compiler is found the install still succeeds and :mod:`cider_pipeline.fuse` runs
+its numpy code, which gives the same bytes, only slower (``tests/test_fusekernel.py``).
+``CIDER_FUSION_KERNEL=0`` in the environment makes fusion use numpy even where the kernel is
+built.
 
-No numpy or Python objects cross the boundary: the functions take the arrays' data pointers
-(the arrays must be C-contiguous and of the dtypes named below), so ctypes releases the GIL
-for the call and the views and blocks of a fusion run in threads.
+The functions take the arrays' data pointers (the arrays must be C-contiguous and of the dtypes
+named below); ctypes releases the GIL for each call, so the views and blocks of a fusion run in
+threads.
 """
 from __future__ import annotations
 
 import ctypes
-import importlib.util
-import logging
-import os
 
 import numpy as np
 
-logger = logging.getLogger(__name__)
+from . import ckernel
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 VERSION = 2  # cider_fusekernel_version() of the source beside this file
+ENV = "CIDER_FUSION_KERNEL"
 
 
 def _ptr(a: np.ndarray, dtype) -> int:
@@ -33,13 +32,7 @@ def _ptr(a: np.ndarray, dtype) -> int:
 class Kernel:
     """The functions of ``_fusekernel.c``, with numpy arrays in and out."""
 
-    def __init__(self, path: str):
-        lib = ctypes.CDLL(path)
-        self.path = path
-        lib.cider_fusekernel_version.restype = ctypes.c_int
-        version = lib.cider_fusekernel_version()
-        if version != VERSION:
-            raise OSError(f"version {version}, expected {VERSION}: a stale build; reinstall (pip install -e .)")
+    def __init__(self, lib: ctypes.CDLL):
         self._backproject = lib.cider_backproject
         self._backproject.argtypes = [_P, _P, _I, _I, _P, _P, _P, _P, _I]
         self._backproject.restype = None
@@ -135,18 +128,9 @@ class Kernel:
 
 
 def load() -> Kernel | None:
-    """The built kernel, or None (not built, or ``CIDER_FUSION_KERNEL=0``)."""
-    if os.environ.get("CIDER_FUSION_KERNEL", "1").strip() in ("0", "no", "false", "off"):
-        return None
-    spec = importlib.util.find_spec("cider_pipeline._fusekernel")  # locates the file, imports nothing
-    if spec is None or not spec.origin:
-        logger.debug("the compiled fusion kernel is not built; fusion uses numpy")
-        return None
-    try:
-        return Kernel(spec.origin)
-    except (OSError, AttributeError) as e:  # a broken or foreign build: numpy gives the same result
-        logger.warning("the compiled fusion kernel %s does not load (%s); fusion uses numpy", spec.origin, e)
-        return None
+    """The built kernel, or None (not built, stale, or ``CIDER_FUSION_KERNEL=0``)."""
+    lib = ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", VERSION, ENV)
+    return None if lib is None else Kernel(lib)
 
 
 KERNEL = load()

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from . import geometry as _geometry
+from . import agckernel
 from .geometry import homography_warp
 
 
@@ -184,6 +185,13 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
         return torch.empty((B, out_c, planes, H, W), dtype=ref_feat.dtype, device=ref_feat.device,
                            memory_format=torch.channels_last_3d)
 
+    if similarity == "agc" and agckernel.usable(ref_feat, srcs, depths, groups):
+        # the compiled kernel: every plane in one pass, no warped temporary (not even a chunk's)
+        args = (ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths, groups)
+        if not as_chunks:
+            return agckernel.agc_volume(*args, empty(D), (0, D))
+        return [agckernel.agc_volume(*args, empty(min(D, d0 + depth_chunk) - d0), (d0, min(D, d0 + depth_chunk)))
+                for d0 in range(0, D, depth_chunk)]
     out = None if as_chunks else empty(D)
     chunks = []
     ref_vol = ref_feat.unsqueeze(2)

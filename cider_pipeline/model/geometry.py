@@ -160,6 +160,24 @@ def feature_intrinsics(K: Tensor) -> Tensor:
 CHANNELS_LAST_SAMPLING = True
 
 
+def source_rays(K_ref: Tensor, R_ref: Tensor, t_ref: Tensor, K_src: Tensor, R_src: Tensor, t_src: Tensor,
+                H: int, W: int) -> tuple[Tensor, Tensor]:
+    """The reference pixels' rays in a source camera: ``ray`` (B, 3, H W) and ``trans`` (B, 3)
+    such that reference pixel ``(u, v) = (c + 0.5, r + 0.5)`` at depth ``d`` projects to the
+    homogeneous source pixel ``ray d + trans``: ``K_src (R_rel X_ref + t_rel)`` with ``X_ref =
+    d K_ref^-1 [u, v, 1]^T`` (:func:`homography_warp`; cameras as there, in one dtype)."""
+    B = K_ref.shape[0]
+    dtype, device = K_ref.dtype, K_ref.device
+    R_rel = R_src @ R_ref.transpose(1, 2)
+    t_rel = t_src - (R_rel @ t_ref.unsqueeze(-1)).squeeze(-1)
+    rot = K_src @ R_rel @ torch.linalg.inv(K_ref)                   # (B, 3, 3)
+    trans = (K_src @ t_rel.unsqueeze(-1)).view(B, 3)
+    v, u = torch.meshgrid(torch.arange(H, dtype=dtype, device=device) + 0.5,
+                          torch.arange(W, dtype=dtype, device=device) + 0.5, indexing="ij")
+    pix = torch.stack((u.reshape(-1), v.reshape(-1), torch.ones(H * W, dtype=dtype, device=device)))
+    return rot @ pix, trans
+
+
 def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                     K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor,
                     out_hw: Optional[tuple[int, int]] = None, return_mask: bool = False):
@@ -220,17 +238,8 @@ def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tenso
         m.to(dtype=dtype, device=device) for m in (K_ref, R_ref, t_ref, K_src, R_src, t_src))
     depths = depths.to(dtype=dtype, device=device)
 
-    # Reference camera frame -> source pixel homogeneous coordinates:
-    # p = K_src (R_rel X_ref + t_rel), X_ref = d K_ref^-1 [u v 1]^T.
-    R_rel = R_src @ R_ref.transpose(1, 2)
-    t_rel = t_src - (R_rel @ t_ref.unsqueeze(-1)).squeeze(-1)
-    rot = K_src @ R_rel @ torch.linalg.inv(K_ref)                   # (B, 3, 3)
-    trans = (K_src @ t_rel.unsqueeze(-1)).view(B, 3, 1, 1)         # (B, 3, 1, 1)
-
-    v, u = torch.meshgrid(torch.arange(H, dtype=dtype, device=device) + 0.5,
-                          torch.arange(W, dtype=dtype, device=device) + 0.5, indexing="ij")
-    pix = torch.stack((u.reshape(-1), v.reshape(-1), torch.ones(H * W, dtype=dtype, device=device)))
-    ray = (rot @ pix).unsqueeze(2)                                  # (B, 3, 1, HW)
+    ray, trans = source_rays(K_ref, R_ref, t_ref, K_src, R_src, t_src, H, W)
+    ray, trans = ray.unsqueeze(2), trans.view(B, 3, 1, 1)          # (B, 3, 1, HW), (B, 3, 1, 1)
     if depths.dim() == 2:
         d = depths.view(B, 1, D, 1)
     else:

@@ -1,0 +1,90 @@
+"""The compiled AGC cost volume of the CPU inference path (``_agckernel.c``), or None.
+
+One pass per plane and pixel instead of ``grid_sample``, a product and a group sum per source:
+no warped (C, planes, H, W) temporary, about 2.7x faster than that path at 200x144 features
+(docs/BENCHMARKS.md), the same values to float32 rounding (``tests/model/test_agckernel.py``).
+Built by ``setup.py`` as an optional extension (:mod:`cider_pipeline.ckernel`);
+``CIDER_AGC_KERNEL=0`` in the environment chooses the torch path even where it is built.
+"""
+from __future__ import annotations
+
+import ctypes
+from concurrent.futures import ThreadPoolExecutor
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from .. import ckernel
+from .geometry import source_rays
+
+VERSION = 1  # cider_agckernel_version() of the source beside this file
+ENV = "CIDER_AGC_KERNEL"
+MAX_CHANNELS = 256  # MAX_C there
+
+_P, _I = ctypes.c_void_p, ctypes.c_int64
+
+
+def load():
+    lib = ckernel.load("cider_pipeline.model._agckernel", "cider_agckernel_version", VERSION, ENV)
+    if lib is not None:
+        lib.cider_agc_volume.argtypes = [_P, _P, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P, _I, _I, _P]
+        lib.cider_agc_volume.restype = ctypes.c_int
+    return lib
+
+
+LIB = load()
+
+
+def usable(ref_feat: Tensor, srcs: Sequence[Tensor], depths: Tensor, groups: int) -> bool:
+    """Whether :func:`agc_volume` takes these inputs: the kernel built, float32 on the CPU,
+    plane depths (B, D), sources of one size, at most ``MAX_CHANNELS`` channels."""
+    C = ref_feat.shape[1]
+    return (LIB is not None and ref_feat.device.type == "cpu" and ref_feat.dtype == torch.float32
+            and depths.dim() == 2 and C <= MAX_CHANNELS and C % groups == 0
+            and all(s.dtype == torch.float32 and s.device.type == "cpu" and s.shape == srcs[0].shape
+                    for s in srcs))
+
+
+def agc_volume(ref_feat: Tensor, srcs: Sequence[Tensor], K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
+               K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor, groups: int,
+               out: Tensor, planes: tuple[int, int]) -> Tensor:
+    """Planes ``planes = (d0, d1)`` of the AGC volume into ``out`` (B, G, d1 - d0, H, W), a
+    channels-last-3D float32 tensor: the mean over the sources of the group-wise correlations of
+    ``cost_volume.group_correlation`` (arguments as ``build_cost_volume``'s; ``srcs`` a list of
+    S (B, C, Hs, Ws)).  The planes run in ``torch.get_num_threads()`` threads."""
+    B, C, H, W = ref_feat.shape
+    S, (Hs, Ws) = len(srcs), srcs[0].shape[-2:]
+    d0, d1 = planes
+    if out.shape != (B, groups, d1 - d0, H, W) or not out.is_contiguous(memory_format=torch.channels_last_3d):
+        raise ValueError(f"agc_volume: out must be a channels-last-3D {(B, groups, d1 - d0, H, W)} tensor")
+    dtype = ref_feat.dtype
+    cams = [m.to(dtype) for m in (K_ref, R_ref, t_ref, K_src, R_src, t_src)]
+    rays, trans = zip(*(source_rays(*cams[:3], cams[3][:, s], cams[4][:, s], cams[5][:, s], H, W)
+                        for s in range(S)))
+    rays = torch.stack(rays, 1).contiguous()             # (B, S, 3, H W)
+    trans = torch.stack(trans, 1).contiguous()           # (B, S, 3)
+    ref_cl = ref_feat.permute(0, 2, 3, 1).contiguous()   # (B, H, W, C)
+    src_cl = [s.permute(0, 2, 3, 1).contiguous() for s in srcs]
+    dep = depths[:, d0:d1].to(dtype).contiguous()
+    D = d1 - d0
+    ptrs = [(ctypes.c_void_p * S)(*[s[b].data_ptr() for s in src_cl]) for b in range(B)]
+    threads = max(1, min(torch.get_num_threads(), D))
+    tasks = [(b, D * i // threads, D * (i + 1) // threads) for b in range(B) for i in range(threads)]
+
+    def run(task):
+        b, a, e = task
+        if e > a:
+            # out[b] is (D, H W, G) physically; the kernel indexes planes from 0 there
+            rc = LIB.cider_agc_volume(ref_cl[b].data_ptr(), ptrs[b], S, Hs, Ws, H, W, C, groups,
+                                      rays[b].data_ptr(), trans[b].data_ptr(), dep[b].data_ptr(), a, e,
+                                      out[b].data_ptr())
+            if rc != 0:
+                raise ValueError(f"agc kernel: {C} channels in {groups} groups not supported")
+
+    if len(tasks) == 1:
+        run(tasks[0])
+    else:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            list(pool.map(run, tasks))
+    return out

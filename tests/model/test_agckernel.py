@@ -1,0 +1,120 @@
+"""The compiled AGC cost volume (cider_pipeline/model/_agckernel.c) against the torch paths.
+
+The kernel runs on the no-grad float32 CPU path of ``build_cost_volume``; it must give the
+volume of the plain autograd code (computed in float64 as the reference) to float32 rounding,
+as the torch inference path does.  Stated tolerance: 2e-5 absolute on values of order 1 (the
+two float32 paths differ in how they round the sample coordinates: grid_sample's normalised
+grid against the pixel index directly).
+"""
+import math
+
+import pytest
+import torch
+
+from cider_pipeline.model import agckernel, build_cost_volume, cost_volume
+
+needs_kernel = pytest.mark.skipif(agckernel.LIB is None, reason="the AGC kernel is not built (no C compiler?)")
+
+
+def _rot_y(deg):
+    a = math.radians(deg)
+    return torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]],
+                        dtype=torch.float64)
+
+
+def scene(B=2, S=3, C=32, H=6, W=7, Hs=9, Ws=11, D=5, seed=0, turn=2.0):
+    """Random features; sources of another size than the reference, turned and shifted (with a
+    large ``turn`` some planes fall behind a source camera or outside it)."""
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.randn(B, C, H, W, generator=g, dtype=torch.float64)
+    src = torch.randn(B, S, C, Hs, Ws, generator=g, dtype=torch.float64)
+    K_ref = torch.tensor([[6.0, 0.0, W / 2], [0.0, 6.0, H / 2], [0.0, 0.0, 1.0]], dtype=torch.float64).expand(B, 3, 3)
+    K_src = torch.tensor([[9.0, 0.0, Ws / 2 + 0.2], [0.0, 9.0, Hs / 2 - 0.3], [0.0, 0.0, 1.0]],
+                         dtype=torch.float64).expand(B, S, 3, 3)
+    R_ref = torch.eye(3, dtype=torch.float64).expand(B, 3, 3)
+    t_ref = torch.zeros(B, 3, dtype=torch.float64)
+    R_src = torch.stack([torch.stack([_rot_y(turn * (s + 1) * (b + 1)) for s in range(S)]) for b in range(B)])
+    t_src = torch.stack([torch.stack([torch.tensor([-0.1 * (s + 1), 0.03 * b, 0.02], dtype=torch.float64)
+                                      for s in range(S)]) for b in range(B)])
+    depths = torch.linspace(1.0, 3.0, D, dtype=torch.float64).expand(B, D)
+    return [x.contiguous() for x in (ref, src, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths)]
+
+
+def volumes(monkeypatch, args, groups=8, **kw):
+    """(float64 autograd reference, float32 kernel, float32 torch inference path)."""
+    truth = build_cost_volume(*args, similarity="agc", groups=groups)
+    a32 = [x.float() for x in args]
+    with torch.no_grad():
+        assert agckernel.usable(a32[0], list(a32[1].unbind(1)), a32[-1], groups)
+        kernel = build_cost_volume(*a32, similarity="agc", groups=groups, **kw)
+        monkeypatch.setattr(agckernel, "LIB", None)
+        torch_path = build_cost_volume(*a32, similarity="agc", groups=groups, **kw)
+    return truth, kernel, torch_path
+
+
+def cat(v):
+    return torch.cat(v, dim=2) if isinstance(v, list) else v
+
+
+@needs_kernel
+@pytest.mark.parametrize("groups", [8, 4])
+@pytest.mark.parametrize("turn", [2.0, 30.0])
+def test_kernel_volume_equals_the_torch_paths(monkeypatch, groups, turn):
+    truth, kernel, torch_path = volumes(monkeypatch, scene(turn=turn), groups)
+    assert kernel.dtype == torch.float32 and kernel.is_contiguous(memory_format=torch.channels_last_3d)
+    assert kernel.shape == truth.shape
+    torch.testing.assert_close(kernel, truth.float(), rtol=0, atol=2e-5)
+    torch.testing.assert_close(torch_path, truth.float(), rtol=0, atol=2e-5)
+
+
+@needs_kernel
+@pytest.mark.parametrize("threads", [1, 3])
+def test_kernel_as_chunks_and_in_threads(monkeypatch, threads):
+    """The streamed form (a list of depth chunks) and any thread count give the same volume."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        truth, kernel, torch_path = volumes(monkeypatch, scene(B=1, D=7), as_chunks=True, depth_chunk=3)
+    finally:
+        torch.set_num_threads(old)
+    assert isinstance(kernel, list) and [c.shape[2] for c in kernel] == [3, 3, 1]
+    assert all(c.is_contiguous(memory_format=torch.channels_last_3d) for c in kernel)
+    torch.testing.assert_close(cat(kernel), truth.float(), rtol=0, atol=2e-5)
+    torch.testing.assert_close(cat(kernel), cat(torch_path), rtol=0, atol=2e-5)
+
+
+@needs_kernel
+@pytest.mark.parametrize("turn", [12.0, 100.0])
+def test_kernel_zero_padding_at_the_borders_and_behind_the_camera(monkeypatch, turn):
+    """Constant features: the volume is the bilinear weight inside the source (1 well inside,
+    a fraction within a pixel of the border, 0 beyond or behind the source camera), as
+    grid_sample's zero padding gives; turned by 100 and 200 deg, planes fall behind the source."""
+    args = scene(B=2, S=1, D=4, turn=turn)
+    args[0] = torch.ones_like(args[0])
+    args[1] = torch.ones_like(args[1])
+    truth, kernel, _ = volumes(monkeypatch, args)
+    torch.testing.assert_close(kernel, truth.float(), rtol=0, atol=2e-6)
+    assert (truth == 0).any()
+    if turn < 90:
+        inside = (truth > 1 - 1e-9).float().mean()
+        assert 0 < inside < 1 and ((truth > 1e-6) & (truth < 1 - 1e-6)).any()
+
+
+@needs_kernel
+def test_network_forward_with_and_without_the_kernel(monkeypatch):
+    """A whole CIDER forward (random weights, for inference) is the same to 1e-4."""
+    from cider_pipeline.model import CIDER, optimize
+
+    torch.manual_seed(0)
+    model = optimize.for_inference(CIDER().eval())
+    B, N, H, W = 1, 3, 64, 80
+    images = torch.rand(B, N, 3, H, W)
+    K = torch.tensor([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]]).expand(B, N, 3, 3).contiguous()
+    R = torch.stack([_rot_y(3.0 * i).float() for i in range(N)]).expand(B, N, 3, 3).contiguous()
+    t = torch.tensor([[0.0, 0, 0], [-0.1, 0, 0], [0.1, 0.01, 0]]).expand(B, N, 3).contiguous()
+    with torch.no_grad():
+        a = model(images, K, R, t, 2.0, 6.0, 16)
+        monkeypatch.setattr(agckernel, "LIB", None)
+        b = model(images, K, R, t, 2.0, 6.0, 16)
+    for key in ("depth", "confidence"):
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-4)

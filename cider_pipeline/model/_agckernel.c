@@ -9,12 +9,14 @@
  * Built by setup.py as an optional extension, loaded with ctypes (which releases the GIL:
  * threads take blocks of planes).  No Python headers needed.
  *
- * Layouts (float32, C-contiguous): ref (H W, C) and each source (Hs Ws, C), channels last;
+ * Layouts (float32, C-contiguous): ref (H W, C) and each source (Hs Ws, C), channels last and
+ * group-minor (channel j of group g at j G + g, j < C / G);
  * rays (S, 3, H W): K_src R_rel K_ref^-1 [u v 1] per source and pixel; trans (S, 3):
  * K_src t_rel; depths (D); out (D, H W, G) (channels-last-3D (G, D, H, W)), of which this call
  * writes planes d0 to d1 - 1. */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #if defined(_WIN32)
 #define CIDER_EXPORT __declspec(dllexport)
@@ -32,51 +34,64 @@ CIDER_EXPORT int cider_agc_volume(const float *ref, const float *const *srcs, in
 {
     if (C > MAX_C || C % G)
         return -1;
-    const int64_t HW = H * W, per = C / G;
+    const int64_t HW = H * W, per = C / G, nd = d1 - d0;
     const float scale = 1.0f / (float)(per * S);
-    float sample[MAX_C], corr[MAX_C];
-    for (int64_t d = d0; d < d1; d++) {
-        const float dep = depths[d];
-        for (int64_t p = 0; p < HW; p++) {
-            const float *f = ref + p * C;
-            for (int64_t g = 0; g < G; g++)
-                corr[g] = 0.0f;
-            for (int64_t s = 0; s < S; s++) {
-                const float *ray = rays + s * 3 * HW, *tr = trans + 3 * s;
-                const float z = ray[2 * HW + p] * dep + tr[2];
+    float acc[MAX_C] = {0};
+    float *corr = malloc((size_t)(nd > 0 ? nd : 1) * (size_t)G * sizeof(float));
+    if (!corr)
+        return -2;
+    /* pixel by pixel, and for each the planes in order: along a plane sweep the samples walk the
+     * epipolar line in small steps, so each source's features stay in the cache */
+    for (int64_t p = 0; p < HW; p++) {
+        const float *f = ref + p * C;
+        for (int64_t i = 0; i < nd * G; i++)
+            corr[i] = 0.0f;
+        for (int64_t s = 0; s < S; s++) {
+            const float *ray = rays + s * 3 * HW, *tr = trans + 3 * s, *src = srcs[s];
+            const float rx = ray[p], ry = ray[HW + p], rz = ray[2 * HW + p];
+            for (int64_t i = 0; i < nd; i++) {
+                const float dep = depths[d0 + i];
+                const float z = rz * dep + tr[2];
                 if (!(z > MIN_PROJECTED_DEPTH))
                     continue;  /* behind the source camera: zeros */
-                const float x = (ray[p] * dep + tr[0]) / z - 0.5f;  /* grid_sample's pixel index */
-                const float y = (ray[HW + p] * dep + tr[1]) / z - 0.5f;
+                const float x = (rx * dep + tr[0]) / z - 0.5f;  /* grid_sample's pixel index */
+                const float y = (ry * dep + tr[1]) / z - 0.5f;
                 if (!(x > -1.0f && x < (float)Ws && y > -1.0f && y < (float)Hs))
                     continue;  /* no corner inside (NaN too): zeros */
                 const float fx = floorf(x), fy = floorf(y);
                 const int64_t x0 = (int64_t)fx, y0 = (int64_t)fy;
                 const float ax = x - fx, ay = y - fy;
-                const float w[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
-                const int64_t cx[4] = {x0, x0 + 1, x0, x0 + 1}, cy[4] = {y0, y0, y0 + 1, y0 + 1};
-                const float *src = srcs[s];
-                for (int64_t c = 0; c < C; c++)
-                    sample[c] = 0.0f;
-                for (int k = 0; k < 4; k++) {
-                    if (cx[k] < 0 || cx[k] >= Ws || cy[k] < 0 || cy[k] >= Hs)
-                        continue;
-                    const float *q = src + (cy[k] * Ws + cx[k]) * C, wk = w[k];
-                    for (int64_t c = 0; c < C; c++)
-                        sample[c] += wk * q[c];
+                /* corners outside the source weigh 0 (zero padding), read at a clamped address */
+                const int in_x0 = x0 >= 0, in_x1 = x0 + 1 < Ws, in_y0 = y0 >= 0, in_y1 = y0 + 1 < Hs;
+                const float w0 = in_x0 & in_y0 ? (1 - ax) * (1 - ay) : 0.0f, w1 = in_x1 & in_y0 ? ax * (1 - ay) : 0.0f;
+                const float w2 = in_x0 & in_y1 ? (1 - ax) * ay : 0.0f, w3 = in_x1 & in_y1 ? ax * ay : 0.0f;
+                const int64_t xa = in_x0 ? x0 : 0, xb = in_x1 ? x0 + 1 : Ws - 1;
+                const int64_t ya = in_y0 ? y0 : 0, yb = in_y1 ? y0 + 1 : Hs - 1;
+                const float *q0 = src + (ya * Ws + xa) * C, *q1 = src + (ya * Ws + xb) * C;
+                const float *q2 = src + (yb * Ws + xa) * C, *q3 = src + (yb * Ws + xb) * C;
+                /* channels come group-minor (c = j G + g, see agckernel.py): each group's sum over
+                 * its channels j is a sum of whole rows of G, in order */
+                float *cg = corr + i * G;
+                for (int64_t j = 0; j < per; j++) {
+                    const int64_t o = j * G;
+                    for (int64_t g = 0; g < G; g++) {
+                        const float v = w0 * q0[o + g] + w1 * q1[o + g] + w2 * q2[o + g] + w3 * q3[o + g];
+                        acc[g] += f[o + g] * v;
+                    }
                 }
                 for (int64_t g = 0; g < G; g++) {
-                    float acc = 0.0f;
-                    for (int64_t c = g * per; c < (g + 1) * per; c++)
-                        acc += f[c] * sample[c];
-                    corr[g] += acc;
+                    cg[g] += acc[g];
+                    acc[g] = 0.0f;
                 }
             }
-            float *o = out + (d * HW + p) * G;
+        }
+        for (int64_t i = 0; i < nd; i++) {
+            float *o = out + ((d0 + i) * HW + p) * G;
             for (int64_t g = 0; g < G; g++)
-                o[g] = corr[g] * scale;
+                o[g] = corr[i * G + g] * scale;
         }
     }
+    free(corr);
     return 0;
 }
 

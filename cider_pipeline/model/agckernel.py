@@ -64,8 +64,11 @@ def agc_volume(ref_feat: Tensor, srcs: Sequence[Tensor], K_ref: Tensor, R_ref: T
                         for s in range(S)))
     rays = torch.stack(rays, 1).contiguous()             # (B, S, 3, H W)
     trans = torch.stack(trans, 1).contiguous()           # (B, S, 3)
-    ref_cl = ref_feat.permute(0, 2, 3, 1).contiguous()   # (B, H, W, C)
-    src_cl = [s.permute(0, 2, 3, 1).contiguous() for s in srcs]
+    def group_minor(x):  # (B, C, h, w) -> (B, h, w, C / G, G): channel g C/G + j at j G + g
+        return x.permute(0, 2, 3, 1).unflatten(-1, (groups, C // groups)).transpose(-1, -2).contiguous()
+
+    ref_cl = group_minor(ref_feat)
+    src_cl = [group_minor(s) for s in srcs]
     dep = depths[:, d0:d1].to(dtype).contiguous()
     D = d1 - d0
     ptrs = [(ctypes.c_void_p * S)(*[s[b].data_ptr() for s in src_cl]) for b in range(B)]

@@ -136,13 +136,9 @@ def assert_same_fusion(a, b, atol=1e-6):
     assert np.array_equal(a.colors, b.colors)
 
 
-@pytest.mark.parametrize("dedup", [True, False])
-def test_batched_fusion_equals_the_plain_loop(dedup):
-    """fuse_views checks all sources of a reference at once and sums at the end; the plain
-    per-(reference, source) loop (tests/fuse_reference.py, the fuser before that rewrite) gives
-    the same cloud: with colours, masks, a noisy view, an unconfident region, uneven source lists."""
-    from fuse_reference import fuse_views_plain
-
+def uneven_sphere_scene():
+    """The sphere scene made harder: a noisy view, an unconfident region, random colours and a
+    view without, a mask, uneven source lists and a view without sources."""
     cams, depths, confs, sources = sphere_scene(n=8)
     rng = np.random.default_rng(3)
     depths[3] = depths[3] * (1 + 0.01 * rng.standard_normal(depths[3].shape)).astype(np.float32)
@@ -154,6 +150,17 @@ def test_batched_fusion_equals_the_plain_loop(dedup):
     masks[1][:, :20] = False
     sources = [s[: 3 + i % 5] for i, s in enumerate(sources)]
     sources[6] = []
+    return cams, depths, confs, colors, masks, sources
+
+
+@pytest.mark.parametrize("dedup", [True, False])
+def test_batched_fusion_equals_the_plain_loop(dedup):
+    """fuse_views checks all sources of a reference at once and sums at the end; the plain
+    per-(reference, source) loop (tests/fuse_reference.py, the fuser before that rewrite) gives
+    the same cloud: with colours, masks, a noisy view, an unconfident region, uneven source lists."""
+    from fuse_reference import fuse_views_plain
+
+    cams, depths, confs, colors, masks, sources = uneven_sphere_scene()
     for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}, {"max_normal_error": 10.0}):
         a = fuse_views_plain(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
         b = fuse_views(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)

@@ -2,28 +2,16 @@
 gives the numpy path's results bit for bit: each function against the numpy code it replaces,
 and whole fusions (colours, masks, noise, uneven sources, views of other sizes, the normal
 check) with and without it."""
-import shutil
-import sysconfig
-
 import numpy as np
 import pytest
 
 from cider_pipeline import fuse, fusekernel
 from cider_pipeline.geometry import Camera, look_at, normals_from_depth
 
-from test_fuse import sphere_scene
+from test_fuse import sphere_scene, uneven_sphere_scene
 
 KERNEL = fusekernel.KERNEL
 needs_kernel = pytest.mark.skipif(KERNEL is None, reason="the fusion kernel is not built (no C compiler?)")
-
-
-def test_the_kernel_is_built_where_a_compiler_is():
-    """setup.py builds it as an optional extension: with a C compiler on the machine it must be
-    there (a failed build would silently leave fusion on the slower numpy path)."""
-    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    if shutil.which(cc) is None:
-        pytest.skip(f"no C compiler ({cc}) on this machine")
-    assert KERNEL is not None, "the fusion kernel is not built; reinstall (pip install -e .)"
 
 
 def test_switched_off_by_the_environment(monkeypatch):
@@ -110,17 +98,7 @@ def assert_identical(a, b):
 @needs_kernel
 @pytest.mark.parametrize("dedup", [True, False])
 def test_fusion_with_the_kernel_is_numpys_bit_for_bit(monkeypatch, dedup):
-    cams, depths, confs, sources = sphere_scene(n=8)
-    rng = np.random.default_rng(3)
-    depths[3] = depths[3] * (1 + 0.01 * rng.standard_normal(depths[3].shape)).astype(np.float32)
-    confs[5] = np.where(rng.random(confs[5].shape) < 0.3, 0.5, confs[5]).astype(np.float32)
-    colors = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in cams]
-    colors[2] = None
-    masks = [None] * len(cams)
-    masks[1] = np.ones((48, 64), bool)
-    masks[1][:, :20] = False
-    sources = [s[: 3 + i % 5] for i, s in enumerate(sources)]
-    sources[6] = []
+    cams, depths, confs, colors, masks, sources = uneven_sphere_scene()
     for kw in ({}, {"min_views": 2}, {"max_reproj_error": 0.7}, {"max_normal_error": 10.0},
                {"max_normal_error": 25.0, "max_rel_depth_diff": 0.002}):
         a, b = fuse_both(monkeypatch, depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)

@@ -1,0 +1,49 @@
+"""Loading the optional compiled kernels (cider_pipeline.ckernel): what is refused, and how."""
+import logging
+import shutil
+import sysconfig
+
+import pytest
+
+from cider_pipeline import ckernel
+
+
+def test_the_kernels_are_built_where_a_compiler_is():
+    """setup.py builds them as optional extensions: with a C compiler on the machine they must be
+    there (a failed build would silently leave fusion and the network on their slower paths)."""
+    from cider_pipeline import fusekernel
+    from cider_pipeline.model import agckernel
+
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}) on this machine")
+    assert fusekernel.KERNEL is not None, "the fusion kernel is not built; reinstall (pip install -e .)"
+    assert agckernel.LIB is not None, "the AGC kernel is not built; reinstall (pip install -e .)"
+
+
+def test_switches(monkeypatch):
+    for value, off in (("0", True), ("off", True), ("No", True), ("false", True), ("1", False), ("", False)):
+        monkeypatch.setenv("CIDER_TEST_KERNEL", value)
+        assert ckernel.disabled("CIDER_TEST_KERNEL") is off
+    monkeypatch.delenv("CIDER_TEST_KERNEL")
+    assert not ckernel.disabled("CIDER_TEST_KERNEL")
+
+
+def test_a_missing_module_is_none():
+    assert ckernel.load("cider_pipeline._no_such_kernel", "v", 1, "CIDER_TEST_KERNEL") is None
+
+
+def test_a_stale_build_is_refused_with_a_warning(caplog):
+    """A built library whose interface version is not the source's (a stale build) is not used."""
+    from cider_pipeline import fusekernel
+
+    if fusekernel.KERNEL is None:
+        pytest.skip("the fusion kernel is not built")
+    with caplog.at_level(logging.WARNING):
+        lib = ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", fusekernel.VERSION + 1,
+                           "CIDER_TEST_KERNEL")
+    assert lib is None and "stale build" in caplog.text
+    with caplog.at_level(logging.WARNING):  # a library without the version symbol: a foreign build
+        assert ckernel.load("cider_pipeline._fusekernel", "no_such_symbol", 1, "CIDER_TEST_KERNEL") is None
+    assert ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", fusekernel.VERSION,
+                        "CIDER_TEST_KERNEL") is not None

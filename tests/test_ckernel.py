@@ -17,8 +17,9 @@ def test_the_kernels_are_built_where_a_compiler_is():
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}) on this machine")
-    assert fusekernel.KERNEL is not None, "the fusion kernel is not built; reinstall (pip install -e .)"
-    assert agckernel.LIB is not None, "the AGC kernel is not built; reinstall (pip install -e .)"
+    for module, loaded, name in ((fusekernel, fusekernel.KERNEL, "fusion"), (agckernel, agckernel.LIB, "AGC")):
+        if not ckernel.disabled(module.ENV):  # (switched off on purpose: nothing to check)
+            assert loaded is not None, f"the {name} kernel is not built; reinstall (pip install -e .)"
 
 
 def test_switches(monkeypatch):

@@ -237,14 +237,12 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
     pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
     positions in ``flat_r`` and global source pixels, ordered by source, then candidate.
     ``min_cos_normal``: also require this cosine between the two pixels' normals (``V.normal``
-    filled at every valid pixel).  With the compiled kernel (:mod:`~cider_pipeline.fusekernel`),
-    the same pairs ordered by candidate, then source: each candidate's pairs in source order, as
-    here, so every sum over a point's pairs is the same."""
+    filled at every valid pixel).  The compiled kernel (:mod:`~cider_pipeline.fusekernel`), where
+    built, gives the same pairs in the same order."""
     if V.kernel is not None:
-        return V.kernel.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr,
-                                       flat_r, int(a), int(W), depth_r, max_reproj_error * max_reproj_error,
-                                       max_rel_depth_diff,
-                                       min_cos_normal)
+        return V.kernel.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr, flat_r, int(a),
+                                         int(W), depth_r, max_reproj_error * max_reproj_error, max_rel_depth_diff,
+                                         min_cos_normal)
     g_r = a + flat_r
     x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
     P = geo.P

@@ -75,8 +75,8 @@ class Kernel:
 
     def consistent_pairs(self, XN, valid, P, Ws, Hs, offs, Pr, flat_r, a, W, depth_r,
                          max_reproj_error_sq, max_rel_depth_diff, min_cos_normal):
-        """``fuse._consistent_pairs`` (see there), ordered by candidate then source, from the
-        (total, 6) table ``XN``.  ``P`` (m, 3, 4), ``Ws``, ``Hs``, ``offs`` (m,) float64; the
+        """``fuse._consistent_pairs`` (see there; the same pairs in the same order: by source,
+        then candidate), from the (total, 6) table ``XN``.  ``P`` (m, 3, 4), ``Ws``, ``Hs``, ``offs`` (m,) float64; the
         reprojection threshold squared; the normals are read only with ``min_cos_normal``."""
         m, n = len(Ws), len(flat_r)
         cand, g_s = np.empty(m * n, np.int64), np.empty(m * n, np.int64)

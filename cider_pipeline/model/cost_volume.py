@@ -12,8 +12,8 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from . import geometry as _geometry
 from . import agckernel
+from . import geometry as _geometry
 from .geometry import homography_warp
 
 
@@ -173,7 +173,10 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
     regularisation runs in, see :mod:`.optimize`) and filled ``depth_chunk`` planes at a
     time; per chunk one warped source (C channels) and, for the variance, two running sums
     of the chunk are alive, so the working memory beyond the output is about one output's
-    size (AGC) or 3/4 of it (variance, chunk D/4).
+    size (AGC) or 3/4 of it (variance, chunk D/4).  Where the compiled AGC kernel takes the
+    inputs (:func:`.agckernel.usable`: built, CPU, float32, plane depths), the AGC volume is
+    computed by it in one pass, without the warped temporaries (the same values to float32
+    rounding).
     """
     B, C, H, W = ref_feat.shape
     S = len(srcs)

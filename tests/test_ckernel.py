@@ -1,5 +1,6 @@
 """Loading the optional compiled kernels (cider_pipeline.ckernel): what is refused, and how."""
 import logging
+import os
 import shutil
 import sysconfig
 
@@ -14,7 +15,7 @@ def test_the_kernels_are_built_where_a_compiler_is():
     from cider_pipeline import fusekernel
     from cider_pipeline.model import agckernel
 
-    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]  # setuptools' choice
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}) on this machine")
     for module, loaded, name in ((fusekernel, fusekernel.KERNEL, "fusion"), (agckernel, agckernel.LIB, "AGC")):

@@ -15,9 +15,9 @@
  *   cider_finish            the points, normals and colours from those sums
  *
  * The table (fuse._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
- * normal nx, ny, nz side by side (one cache line, where three plus three separate rows would
- * cost six pages, and TLB misses, per gathered pixel); valid is (total) bool; pixel
- * `total - 1` is the sentinel (never valid, XN = 0). */
+ * normal nx, ny, nz side by side, so that a gathered pixel is one cache line (the check alone
+ * measured no faster for it than with six separate rows, docs/BENCHMARKS.md); valid is (total)
+ * bool; pixel `total - 1` is the sentinel (never valid, XN = 0). */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>

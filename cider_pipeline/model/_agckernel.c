@@ -25,18 +25,22 @@
 #endif
 
 #define MAX_C 256
+#if defined(__GNUC__)
+#define INLINE inline __attribute__((always_inline))
+#else
+#define INLINE inline
+#endif
 #define MIN_PROJECTED_DEPTH 1e-6f /* model/geometry.py */
 
-CIDER_EXPORT int cider_agc_volume(const float *ref, const float *const *srcs, int64_t S, int64_t Hs,
-                                  int64_t Ws, int64_t H, int64_t W, int64_t C, int64_t G,
-                                  const float *rays, const float *trans, const float *depths,
-                                  int64_t d0, int64_t d1, float *out)
+/* The volume's planes d0 to d1 - 1; inlined with constant G and per for the paper's G = 8 groups
+ * of 4 channels, so that the channel loops unroll and vectorise. */
+static INLINE int agc_planes(const float *ref, const float *const *srcs, int64_t S, int64_t Hs, int64_t Ws,
+                             int64_t H, int64_t W, const int64_t G, const int64_t per, const float *rays,
+                             const float *trans, const float *depths, int64_t d0, int64_t d1, float *out)
 {
-    if (C > MAX_C || C % G)
-        return -1;
-    const int64_t HW = H * W, per = C / G, nd = d1 - d0;
+    const int64_t C = G * per, HW = H * W, nd = d1 - d0;
     const float scale = 1.0f / (float)(per * S);
-    float acc[MAX_C] = {0};
+    float acc[MAX_C] = {0};  /* G <= C <= MAX_C */
     float *corr = malloc((size_t)(nd > 0 ? nd : 1) * (size_t)G * sizeof(float));
     if (!corr)
         return -2;
@@ -93,6 +97,18 @@ CIDER_EXPORT int cider_agc_volume(const float *ref, const float *const *srcs, in
     }
     free(corr);
     return 0;
+}
+
+CIDER_EXPORT int cider_agc_volume(const float *ref, const float *const *srcs, int64_t S, int64_t Hs,
+                                  int64_t Ws, int64_t H, int64_t W, int64_t C, int64_t G,
+                                  const float *rays, const float *trans, const float *depths,
+                                  int64_t d0, int64_t d1, float *out)
+{
+    if (C > MAX_C || G < 1 || C % G)
+        return -1;
+    if (G == 8 && C == 32)
+        return agc_planes(ref, srcs, S, Hs, Ws, H, W, 8, 4, rays, trans, depths, d0, d1, out);
+    return agc_planes(ref, srcs, S, Hs, Ws, H, W, G, C / G, rays, trans, depths, d0, d1, out);
 }
 
 /* The interface's version: agckernel.py refuses a build of another version. */

@@ -180,8 +180,9 @@ class _Views:
         for j in range(3):
             self.X[j, flat] = X[j]
 
-    def normals_at(self, pixels: np.ndarray) -> np.ndarray:
-        """The (3, total) world normals table, filled at the global ``pixels`` (only the fused
+    def normals_at(self, pixels: np.ndarray) -> None:
+        """Fills the world normals table (``normal``, and ``XN`` with the kernel) at the global
+        ``pixels`` (only the fused
         points' pixels need normals: computed per pixel from its neighbourhood, so a subset gives
         the same values as all valid pixels)."""
         from .geometry import normals_from_depth
@@ -213,7 +214,6 @@ class _Views:
         else:
             with ThreadPoolExecutor(max_workers=_THREADS) as pool:
                 list(pool.map(fill, views))
-        return self.normal
 
 
 class _SourceGeometry:
@@ -221,13 +221,13 @@ class _SourceGeometry:
     projections (rows of ``[K R | K t]``), sizes and offsets in :class:`_Views`."""
 
     def __init__(self, V: _Views, proj: list[np.ndarray], depths: list[np.ndarray], src: list[int]):
-        P = np.stack([proj[s] for s in src])  # (m, 3, 4)
-        self.P = [[P[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
-        self.W = np.array([depths[s].shape[1] for s in src], np.float64)[:, None]
-        self.H = np.array([depths[s].shape[0] for s in src], np.float64)[:, None]
-        self.offset = V.offset[src].astype(np.float64)[:, None]
-        self.P34 = np.ascontiguousarray(P, np.float64)  # the same, flat, for the compiled kernel
-        self.W1, self.H1, self.offset1 = (np.ascontiguousarray(a[:, 0]) for a in (self.W, self.H, self.offset))
+        # flat and contiguous (what the compiled kernel reads); the (m, 1) columns are views of them
+        self.P34 = np.stack([proj[s] for s in src]).astype(np.float64)  # (m, 3, 4)
+        self.W1 = np.array([depths[s].shape[1] for s in src], np.float64)
+        self.H1 = np.array([depths[s].shape[0] for s in src], np.float64)
+        self.offset1 = V.offset[src].astype(np.float64)
+        self.P = [[self.P34[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
+        self.W, self.H, self.offset = self.W1[:, None], self.H1[:, None], self.offset1[:, None]
 
 
 def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
@@ -436,11 +436,6 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views, stats)
     pix, pt = np.concatenate(contrib_pix), np.concatenate(contrib_pt)
-    k = num_views.astype(np.float64)[:, None]
-
-    def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
-        return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
-
     V.normals_at(pix)
     color_table = _color_table(colors, depths, V.sentinel + 1)
     num_views = num_views.astype(np.int32)
@@ -448,6 +443,10 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
         points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, color_table, num_points),
                                                num_views)
     else:
+        def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+            return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
+
+        k = num_views.astype(np.float64)[:, None]
         sum_nrm = sums(V.normal)
         points = (sums(V.X) / k).astype(np.float32)
         norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)

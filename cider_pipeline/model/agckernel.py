@@ -48,40 +48,45 @@ def usable(ref_feat: Tensor, srcs: Sequence[Tensor], depths: Tensor, groups: int
 
 def agc_volume(ref_feat: Tensor, srcs: Sequence[Tensor], K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor, groups: int,
-               out: Tensor, planes: tuple[int, int]) -> Tensor:
-    """Planes ``planes = (d0, d1)`` of the AGC volume into ``out`` (B, G, d1 - d0, H, W), a
-    channels-last-3D float32 tensor: the mean over the sources of the group-wise correlations of
-    ``cost_volume.group_correlation`` (arguments as ``build_cost_volume``'s; ``srcs`` a list of
-    S (B, C, Hs, Ws)).  The planes run in ``torch.get_num_threads()`` threads."""
+               chunks: Sequence[tuple[int, int]]) -> list[Tensor]:
+    """The AGC volume's planes ``d0`` to ``d1 - 1`` for each ``(d0, d1)`` of ``chunks``, as
+    channels-last-3D float32 tensors (B, G, d1 - d0, H, W): the mean over the sources of the
+    group-wise correlations of ``cost_volume.group_correlation`` (arguments as
+    ``build_cost_volume``'s; ``srcs`` a list of S (B, C, Hs, Ws)).  The rays and the reordered
+    features are prepared once for all chunks; the planes run in ``torch.get_num_threads()``
+    threads."""
     B, C, H, W = ref_feat.shape
     S, (Hs, Ws) = len(srcs), srcs[0].shape[-2:]
-    d0, d1 = planes
-    if out.shape != (B, groups, d1 - d0, H, W) or not out.is_contiguous(memory_format=torch.channels_last_3d):
-        raise ValueError(f"agc_volume: out must be a channels-last-3D {(B, groups, d1 - d0, H, W)} tensor")
     dtype = ref_feat.dtype
     cams = [m.to(dtype) for m in (K_ref, R_ref, t_ref, K_src, R_src, t_src)]
     rays, trans = zip(*(source_rays(*cams[:3], cams[3][:, s], cams[4][:, s], cams[5][:, s], H, W)
                         for s in range(S)))
     rays = torch.stack(rays, 1).contiguous()             # (B, S, 3, H W)
     trans = torch.stack(trans, 1).contiguous()           # (B, S, 3)
+
     def group_minor(x):  # (B, C, h, w) -> (B, h, w, C / G, G): channel g C/G + j at j G + g
         return x.permute(0, 2, 3, 1).unflatten(-1, (groups, C // groups)).transpose(-1, -2).contiguous()
 
     ref_cl = group_minor(ref_feat)
     src_cl = [group_minor(s) for s in srcs]
-    dep = depths[:, d0:d1].to(dtype).contiguous()
-    D = d1 - d0
+    dep = depths.to(dtype).contiguous()
     ptrs = [(ctypes.c_void_p * S)(*[s[b].data_ptr() for s in src_cl]) for b in range(B)]
-    threads = max(1, min(torch.get_num_threads(), D))
-    tasks = [(b, D * i // threads, D * (i + 1) // threads) for b in range(B) for i in range(threads)]
+    threads = max(1, torch.get_num_threads())
+    outs, tasks = [], []
+    for d0, d1 in chunks:
+        out = torch.empty((B, groups, d1 - d0, H, W), dtype=dtype, memory_format=torch.channels_last_3d)
+        outs.append(out)
+        n = min(threads, d1 - d0)
+        tasks += [(out, b, d0, d0 + (d1 - d0) * i // n, d0 + (d1 - d0) * (i + 1) // n)
+                  for b in range(B) for i in range(n)]
 
     def run(task):
-        b, a, e = task
+        out, b, d0, a, e = task
         if e > a:
-            # out[b] is (D, H W, G) physically; the kernel indexes planes from 0 there
+            # out[b] is (d1 - d0, H W, G) physically, from plane d0 of dep[b]
             rc = LIB.cider_agc_volume(ref_cl[b].data_ptr(), ptrs[b], S, Hs, Ws, H, W, C, groups,
-                                      rays[b].data_ptr(), trans[b].data_ptr(), dep[b].data_ptr(), a, e,
-                                      out[b].data_ptr())
+                                      rays[b].data_ptr(), trans[b].data_ptr(), dep[b, d0:].data_ptr(),
+                                      a - d0, e - d0, out[b].data_ptr())
             if rc != 0:
                 raise ValueError(f"agc kernel: {C} channels in {groups} groups not supported")
 
@@ -90,4 +95,4 @@ def agc_volume(ref_feat: Tensor, srcs: Sequence[Tensor], K_ref: Tensor, R_ref: T
     else:
         with ThreadPoolExecutor(max_workers=threads) as pool:
             list(pool.map(run, tasks))
-    return out
+    return outs

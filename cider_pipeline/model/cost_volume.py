@@ -190,11 +190,9 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
 
     if similarity == "agc" and agckernel.usable(ref_feat, srcs, depths, groups):
         # the compiled kernel: every plane in one pass, no warped temporary (not even a chunk's)
-        args = (ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths, groups)
-        if not as_chunks:
-            return agckernel.agc_volume(*args, empty(D), (0, D))
-        return [agckernel.agc_volume(*args, empty(min(D, d0 + depth_chunk) - d0), (d0, min(D, d0 + depth_chunk)))
-                for d0 in range(0, D, depth_chunk)]
+        spans = [(d0, min(D, d0 + depth_chunk)) for d0 in range(0, D, depth_chunk)] if as_chunks else [(0, D)]
+        vols = agckernel.agc_volume(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src, depths, groups, spans)
+        return vols if as_chunks else vols[0]
     out = None if as_chunks else empty(D)
     chunks = []
     ref_vol = ref_feat.unsqueeze(2)

@@ -18,7 +18,7 @@ from torch import Tensor
 from .. import ckernel
 from .geometry import source_rays
 
-VERSION = 2  # cider_agckernel_version() of the source beside this file
+VERSION = 3  # cider_agckernel_version() of the source beside this file
 ENV = "CIDER_AGC_KERNEL"
 MAX_CHANNELS = 256  # MAX_C there
 
@@ -38,6 +38,12 @@ def load():
         lib.cider_head_conv.argtypes = [_P, _I, _I, _I, _I, _P, _P, _I, _I]
         lib.cider_head_conv.restype = ctypes.c_int
         lib.cider_agc_set_isa.restype = ctypes.c_int
+        lib.cider_conv_fast.argtypes = [_I]
+        lib.cider_conv_fast.restype = ctypes.c_int
+        lib.cider_conv3.argtypes = [_P, _I, _I, _I, _I, _I, _P, _P, _P, _I, _I, _I, _I, ctypes.c_int]
+        lib.cider_conv3.restype = ctypes.c_int
+        lib.cider_deconv3.argtypes = [_P, _I, _I, _I, _I, _I, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I, ctypes.c_int]
+        lib.cider_deconv3.restype = ctypes.c_int
     return lib
 
 
@@ -175,3 +181,103 @@ def head_conv(x: Tensor, weight: Tensor) -> Tensor:
 
     _run_all(run, tasks, threads)
     return out
+
+
+def conv_usable(conv: torch.nn.Module, x: Tensor) -> bool:
+    """Whether :func:`conv_planes` runs ``conv`` (a ``Conv3d``) on ``x``'s planes: the kernel
+    built with its fast version for this CPU (AVX-512), a 3x3x3 stride-1 convolution with zero
+    padding 1 to 16 or 32 channels, float32 on the CPU, ``x`` (B, C, D, H, W) channels-last 3D
+    with C the convolution's input channels."""
+    return (LIB is not None and isinstance(conv, torch.nn.Conv3d) and x.device.type == "cpu"
+            and x.dtype == torch.float32 and conv.weight.dtype == torch.float32 and x.dim() == 5
+            and x.is_contiguous(memory_format=torch.channels_last_3d)
+            and tuple(conv.kernel_size) == (3, 3, 3) and tuple(conv.stride) == (1, 1, 1)
+            and tuple(conv.padding) == (1, 1, 1) and tuple(conv.dilation) == (1, 1, 1) and conv.groups == 1
+            and conv.padding_mode == "zeros" and conv.in_channels == x.shape[1]
+            and bool(LIB.cider_conv_fast(conv.out_channels)))
+
+
+def conv_weights(conv: torch.nn.Module) -> tuple[Tensor, Tensor | None]:
+    """``conv``'s weight in the kernel's layout (27 taps, Cin, Cout) and its bias (or None);
+    ``conv`` a ``Conv3d`` (weight (Cout, Cin, 3, 3, 3)) or a ``ConvTranspose3d`` ((Cin, Cout, ...))."""
+    order = (2, 3, 4, 0, 1) if isinstance(conv, torch.nn.ConvTranspose3d) else (2, 3, 4, 1, 0)
+    wt = conv.weight.detach().permute(*order).reshape(27, conv.in_channels, conv.out_channels).contiguous()
+    bias = None if conv.bias is None else conv.bias.detach().contiguous()
+    return wt, bias
+
+
+def conv_planes(src: Sequence[int], dst: Sequence[int], H: int, W: int, cin: int, weights: tuple,
+                d0: int, d1: int, relu: bool = False, add: bool = False) -> None:
+    """Output planes ``d0`` to ``d1 - 1`` of a 3x3x3 convolution with zero padding 1 (weights
+    from :func:`conv_weights`) over a volume of ``len(src)`` planes, plane p of the input at
+    address ``src[p]`` and of the output at ``dst[p]``, each (H, W, C) float32 channels-last;
+    with ``add`` the output is added into ``dst``'s planes, then with ``relu`` rectified.  The
+    addresses of planes no output plane reads may be 0.  The rows run in
+    ``torch.get_num_threads()`` threads.  Equal to the convolution to float32 rounding
+    (``tests/model/test_agckernel.py``)."""
+    wt, bias = weights
+    D, cout = len(src), wt.shape[-1]
+    if len(dst) != D or tuple(wt.shape) != (27, cin, cout) or not 0 <= d0 <= d1 <= D:
+        raise ValueError("conv_planes: planes, weights or plane range do not fit")
+    ins, outs = (ctypes.c_void_p * D)(*src), (ctypes.c_void_p * D)(*dst)
+    b = None if bias is None else bias.data_ptr()
+    flags = (1 if relu else 0) | (2 if add else 0)
+    threads = max(1, min(torch.get_num_threads(), H))
+
+    def run(i):
+        h0, h1 = H * i // threads, H * (i + 1) // threads
+        if h1 > h0 and LIB.cider_conv3(ins, D, H, W, cin, cout, wt.data_ptr(), b, outs, d0, d1, h0, h1, flags):
+            raise ValueError(f"conv kernel: {cout} output channels not supported here")
+
+    _run_all(run, list(range(threads)), threads)
+
+
+def deconv_usable(deconv: torch.nn.Module, x: Tensor, size: Sequence[int]) -> bool:
+    """Whether :func:`deconv_planes` runs ``deconv`` (a ``ConvTranspose3d``) on ``x`` to an
+    output of spatial ``size``: the kernel built with its fast version for this CPU (AVX-512),
+    3x3x3, stride 2, padding 1 to 16 or 32 channels, each output size twice the input's or one
+    less, float32 on the CPU, ``x`` channels-last 3D."""
+    return (LIB is not None and isinstance(deconv, torch.nn.ConvTranspose3d) and x.device.type == "cpu"
+            and x.dtype == torch.float32 and deconv.weight.dtype == torch.float32 and x.dim() == 5
+            and x.is_contiguous(memory_format=torch.channels_last_3d)
+            and tuple(deconv.kernel_size) == (3, 3, 3) and tuple(deconv.stride) == (2, 2, 2)
+            and tuple(deconv.padding) == (1, 1, 1) and tuple(deconv.dilation) == (1, 1, 1)
+            and deconv.groups == 1 and deconv.in_channels == x.shape[1] and len(size) == 3
+            and all(2 * i - 1 <= o <= 2 * i for i, o in zip(x.shape[2:], size))
+            and bool(LIB.cider_conv_fast(deconv.out_channels)))
+
+
+def deconv_planes(src: Sequence[int], dst: Sequence[int], size_in: Sequence[int], size_out: Sequence[int],
+                  cin: int, weights: tuple, d0: int, d1: int, relu: bool = False, add: bool = False) -> None:
+    """Output planes ``d0`` to ``d1 - 1`` of a 3x3x3 transposed convolution with stride 2 and
+    padding 1 (weights from :func:`conv_weights`) from an input of ``size_in`` (D, H, W) to an
+    output of ``size_out``, plane addresses as for :func:`conv_planes`; with ``add`` added
+    into ``dst``'s planes, then with ``relu`` rectified (the U-Nets' skip sums).  The rows run
+    in ``torch.get_num_threads()`` threads."""
+    wt, bias = weights
+    (Di, Hi, Wi), (Do, Ho, Wo) = size_in, size_out
+    cout = wt.shape[-1]
+    if len(src) != Di or len(dst) != Do or tuple(wt.shape) != (27, cin, cout) or not 0 <= d0 <= d1 <= Do:
+        raise ValueError("deconv_planes: planes, weights or plane range do not fit")
+    ins, outs = (ctypes.c_void_p * Di)(*src), (ctypes.c_void_p * Do)(*dst)
+    b = None if bias is None else bias.data_ptr()
+    flags = (1 if relu else 0) | (2 if add else 0)
+    threads = max(1, min(torch.get_num_threads(), Ho))
+
+    def run(i):
+        h0, h1 = Ho * i // threads, Ho * (i + 1) // threads
+        if h1 > h0 and LIB.cider_deconv3(ins, Di, Hi, Wi, cin, cout, wt.data_ptr(), b, outs, Do, Ho, Wo,
+                                         d0, d1, h0, h1, flags):
+            raise ValueError("deconv kernel: these sizes or channels are not supported here")
+
+    _run_all(run, list(range(threads)), threads)
+
+
+def plane_addresses(x: Tensor, b: int = 0) -> list[int]:
+    """The address of each depth plane of batch item ``b`` of a channels-last-3D (B, C, D, H, W)
+    tensor (each plane (H, W, C) dense), for :func:`conv_planes` and :func:`deconv_planes`."""
+    if not x.is_contiguous(memory_format=torch.channels_last_3d) and x.shape[1] > 1:
+        raise ValueError("plane_addresses: a channels-last-3D tensor")
+    es = x.element_size()
+    base = x.data_ptr() + b * x.stride(0) * es
+    return [base + p * x.stride(2) * es for p in range(x.shape[2])]

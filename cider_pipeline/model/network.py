@@ -105,6 +105,17 @@ class DeconvBn3d(nn.Module):
         planes at a time (:meth:`depth_slabs`).  On the CPU in float32 with channels-last-3D
         tensors the sum and the ReLU take one pass over each slab (``agckernel.add_relu_rows``,
         where the kernel is built) instead of torch's two."""
+        if PLANE_CONVS and isinstance(self.bn, nn.Identity) and agckernel.deconv_usable(self.deconv, x, skip.shape[2:]) \
+                and skip.is_contiguous(memory_format=torch.channels_last_3d) and skip.dtype == x.dtype:
+            # the compiled kernel: the transposed convolution summed into skip and rectified in one
+            # pass per slab, no temporary (AVX-512 only)
+            weights = agckernel.conv_weights(self.deconv)
+            for b in range(x.shape[0]):
+                src, dst = agckernel.plane_addresses(x, b), agckernel.plane_addresses(skip, b)
+                for d0, d1 in _slab_bounds(skip.shape[2], slab):
+                    agckernel.deconv_planes(src, dst, x.shape[2:], skip.shape[2:], x.shape[1], weights, d0, d1,
+                                            relu=True, add=True)
+            return skip
         for d0, d1, h in self.depth_slabs(x, skip.shape[2:], slab):
             dst = skip[:, :, d0:d1]
             if agckernel.LIB is not None and FUSED_OPS and _dense_rows(dst) and _dense_rows(h) \
@@ -201,6 +212,8 @@ class ResidualBlock3D(nn.Module):
         slabs.
         """
         x = _Planes(holder.pop())      # the cost volume's chunks are freed as the slabs pass them
+        if self._kernel_usable(x):
+            return self._streamed_by_planes(x, slab)
         B, _, D, H, W = x.shape
         # torch.empty only reserves: y's pages are touched slab by slab while x's chunks are freed
         y = torch.empty((B, self.conv10[0].out_channels, D, H, W), dtype=x.dtype,
@@ -222,6 +235,57 @@ class ResidualBlock3D(nn.Module):
 
     def _add_layer12(self, y: Tensor, d0: int, d1: int, h11: Tensor, a: int) -> None:
         _conv_planes(self.conv12, h11, a, d0, d1, y.shape[2], into=y[:, :, d0:d1])
+
+    def _layers(self) -> tuple:
+        return self.conv9, self.conv10, self.conv11, self.conv12
+
+    def _kernel_usable(self, x: "_Planes") -> bool:
+        """Whether :meth:`streamed` runs on the compiled kernel for ``x`` (see
+        :meth:`_streamed_by_planes`): BatchNorm folded, every chunk channels-last 3D."""
+        if not (PLANE_CONVS and all(isinstance(m, (nn.Identity, nn.ReLU)) for layer in self._layers()
+                                  for m in list(layer)[1:])):
+            return False
+        y = x.chunks[0].new_empty((1, self.conv10[0].out_channels, 1, 1, 1))     # layers 10-12 read y
+        return all(agckernel.conv_usable(self.conv9[0], ch) for ch in x.chunks) \
+            and all(agckernel.conv_usable(layer[0], y) for layer in self._layers()[1:])
+
+    def _streamed_by_planes(self, x: "_Planes", step: int) -> Tensor:
+        """:meth:`streamed` on the compiled kernel (``agckernel.conv_planes``), plane by plane.
+
+        Layer 9 writes into a ring of ``step + 2`` planes, layer 10 reads it and writes its
+        planes straight into the output ``y``; layer 11 reads ``y`` into the ring and layer 12
+        adds into ``y`` in place, each ``step`` planes after layer 11 has read them.  No plane
+        is computed twice (the slabs of the oneDNN path compute each layer's edge planes again)
+        and nothing is copied."""
+        B, cin, D, H, W = x.shape
+        c = self.conv10[0].out_channels
+        es = torch.finfo(x.dtype).bits // 8
+        y = torch.empty((B, c, D, H, W), dtype=x.dtype, device=x.device, memory_format=torch.channels_last_3d)
+        bounds = _slab_bounds(D, step)
+        ring = torch.empty((max(d1 - d0 for d0, d1 in bounds) + 2, H, W, c), dtype=x.dtype, device=x.device)
+        weights = [agckernel.conv_weights(layer[0]) for layer in self._layers()]
+        relu = [any(isinstance(m, nn.ReLU) for m in list(layer)[1:]) for layer in self._layers()]
+        starts = [e - ch.shape[2] for ch, e in zip(x.chunks, x.ends)]
+        ring_at = [ring.data_ptr() + (p % ring.shape[0]) * ring.stride(0) * es for p in range(D)]
+        for b in range(B):
+            def x_at(p):
+                i = next(i for i, e in enumerate(x.ends) if e > p)
+                ch = x.chunks[i]
+                return ch.data_ptr() + (b * ch.stride(0) + (p - starts[i]) * ch.stride(2)) * es
+            x_ptrs = [x_at(p) for p in range(D)]
+            y_at = [y.data_ptr() + (b * y.stride(0) + p * y.stride(2)) * es for p in range(D)]
+            for src, layers in ((x_ptrs, (0, 1)), (y_at, (2, 3))):
+                i, j = layers
+                done = 0                              # ring planes computed so far
+                for d0, d1 in bounds:
+                    hi = min(D, d1 + 1)               # the next layer's planes [d0, d1) read [d0 - 1, d1]
+                    agckernel.conv_planes(src, ring_at, H, W, cin if i == 0 else c, weights[i], done, hi,
+                                          relu=relu[i])
+                    done = hi
+                    if i == 0 and b == B - 1:
+                        x.release_below(hi - 1)       # layer 9's later planes read from plane hi - 1 on
+                    agckernel.conv_planes(ring_at, y_at, H, W, c, weights[j], d0, d1, relu=relu[j], add=j == 3)
+        return y
 
 
 class UNet3D(nn.Module):
@@ -459,6 +523,13 @@ def _conv(layer: nn.Module, x: Tensor, depth_pad: Optional[int] = None, into: Op
 #: :meth:`DeconvBn3d._deconv`), its skip sums and heads in the compiled kernel where built;
 #: False: the modules, with the ReLU and sums as passes of their own (``speed.py --no-fused-ops``)
 FUSED_OPS = True
+
+
+#: the residual block's convolutions and the U-Nets' transposed ones (with their skip sums) in the
+#: streamed path on the compiled kernel, where it has its fast version for the CPU (AVX-512:
+#: ``agckernel.conv_planes``, ``agckernel.deconv_planes``); False: as :data:`FUSED_OPS` says
+#: (``speed.py --no-plane-convs``)
+PLANE_CONVS = True
 
 
 def _onednn_fused(x: Tensor) -> bool:

@@ -248,11 +248,12 @@ def test_streamed_regularisation_equals_the_plain_path(exact_slabs, monkeypatch,
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(exact_slabs, monkeypatch, fused):
+@pytest.mark.parametrize("fused,plane_convs", [(True, True), (True, False), (False, False)])
+def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(exact_slabs, monkeypatch, fused,
+                                                                                plane_convs):
     """What `cider depth` runs (BatchNorm folded, channels-last 3D, float32, default slabs; with
-    oneDNN's fused operators and the compiled skip sums, or without) against the unoptimised
-    network with gradients on."""
+    the compiled convolutions where the CPU has AVX-512, with oneDNN's fused operators and the
+    compiled skip sums, or with neither) against the unoptimised network with gradients on."""
     from cider_pipeline.model import agckernel, network
     from cider_pipeline.model.optimize import for_inference
     torch.manual_seed(0)
@@ -263,20 +264,31 @@ def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(
         ref = model(images, K, R, t, dmin, dmax, 40)
     fast.regularization.depth_slab = 8           # 5 slabs
     monkeypatch.setattr(network, "FUSED_OPS", fused)
+    monkeypatch.setattr(network, "PLANE_CONVS", plane_convs)
     calls = []
     if network._MKLDNN.available:
         real = network._MKLDNN.conv_add_
         monkeypatch.setattr(network._MKLDNN, "conv_add_", lambda *a: calls.append("sum") or real(*a))
     if agckernel.LIB is not None:
-        real_rows = agckernel.add_relu_rows
-        monkeypatch.setattr(agckernel, "add_relu_rows", lambda *a: calls.append("rows") or real_rows(*a))
+        for name in ("add_relu_rows", "conv_planes", "deconv_planes"):
+            def spy(*a, _real=getattr(agckernel, name), _name=name, **k):
+                calls.append(_name + ("+" if k.get("add") else ""))
+                return _real(*a, **k)
+            monkeypatch.setattr(agckernel, name, spy)
+    by_planes = plane_convs and agckernel.LIB is not None and bool(agckernel.LIB.cider_conv_fast(16))
     with torch.no_grad():
         out = fast(images, K, R, t, dmin, dmax, 40)
-    if fused and network._MKLDNN.available:
-        assert "sum" in calls                    # layer 12 added into the residual in place
-    if fused and agckernel.LIB is not None:
-        assert "rows" in calls                   # the U-Nets' skip sums in one pass
-    if not fused:
+    if by_planes:       # the residual block and the transposed layers on the compiled kernel (AVX-512)
+        assert calls.count("conv_planes") == 3 * 5 and calls.count("conv_planes+") == 5   # layer 12 added
+        assert calls.count("deconv_planes+") == 2 * (5 + 5)      # 2 U-Nets, 5 slabs of each layer
+        assert "sum" not in calls and "add_relu_rows" not in calls
+    elif fused:
+        assert "conv_planes" not in calls and "deconv_planes+" not in calls
+        if network._MKLDNN.available:
+            assert "sum" in calls                    # layer 12 added into the residual in place
+        if agckernel.LIB is not None:
+            assert "add_relu_rows" in calls          # the U-Nets' skip sums in one pass
+    else:
         assert calls == []
     torch.testing.assert_close(out["prob"], ref["prob"].detach(), rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out["depth"], ref["depth"].detach(), rtol=1e-4, atol=1e-5)

@@ -217,7 +217,7 @@ def conv_planes(src: Sequence[int], dst: Sequence[int], H: int, W: int, cin: int
     (``tests/model/test_agckernel.py``)."""
     wt, bias = weights
     D, cout = len(src), wt.shape[-1]
-    if len(dst) != D or tuple(wt.shape) != (27, cin, cout) or not 0 <= d0 <= d1 <= D:
+    if len(dst) != D or tuple(wt.shape) != (27, cin, cout) or wt.dtype != torch.float32 or not 0 <= d0 <= d1 <= D:
         raise ValueError("conv_planes: planes, weights or plane range do not fit")
     ins, outs = (ctypes.c_void_p * D)(*src), (ctypes.c_void_p * D)(*dst)
     b = None if bias is None else bias.data_ptr()
@@ -257,7 +257,8 @@ def deconv_planes(src: Sequence[int], dst: Sequence[int], size_in: Sequence[int]
     wt, bias = weights
     (Di, Hi, Wi), (Do, Ho, Wo) = size_in, size_out
     cout = wt.shape[-1]
-    if len(src) != Di or len(dst) != Do or tuple(wt.shape) != (27, cin, cout) or not 0 <= d0 <= d1 <= Do:
+    if len(src) != Di or len(dst) != Do or tuple(wt.shape) != (27, cin, cout) or wt.dtype != torch.float32 \
+            or not 0 <= d0 <= d1 <= Do or not all(2 * i - 1 <= o <= 2 * i for i, o in zip(size_in, size_out)):
         raise ValueError("deconv_planes: planes, weights or plane range do not fit")
     ins, outs = (ctypes.c_void_p * Di)(*src), (ctypes.c_void_p * Do)(*dst)
     b = None if bias is None else bias.data_ptr()

@@ -6,6 +6,7 @@ as the torch inference path does.  Stated tolerance: 2e-5 absolute on values of 
 two float32 paths differ in how they round the sample coordinates: grid_sample's normalised
 grid against the pixel index directly).
 """
+import copy
 import math
 
 import pytest
@@ -185,3 +186,116 @@ def test_head_kernel_is_used_only_where_it_applies():
                                      torch.randn(1, 8, 3, 3, 3))             # the fast version has 16 channels
     with pytest.raises(ValueError, match="head_usable"):
         agckernel.head_conv(x, w)
+
+
+needs_fast_conv = pytest.mark.skipif(agckernel.LIB is None or not agckernel.LIB.cider_conv_fast(16),
+                                     reason="no fast convolution kernel here (not built, or no AVX-512)")
+
+
+def _cl(x):
+    return x.contiguous(memory_format=torch.channels_last_3d)
+
+
+@needs_fast_conv
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("cin,cout,D,H,W", [(8, 16, 5, 13, 29), (16, 16, 3, 1, 1), (16, 16, 2, 2, 2),
+                                            (16, 32, 4, 7, 14), (32, 32, 3, 26, 5), (16, 16, 1, 3, 1),
+                                            (3, 16, 2, 12, 13)])
+def test_conv_kernel_equals_the_3d_convolution(threads, cin, cout, D, H, W):
+    """The residual block's compiled convolution (3x3x3, zero padding 1, bias; then added into
+    the output and / or rectified): the 3D convolution at the faces, for rows and columns that
+    fill no block of 12 or end in a partial one, one plane, one row, one column; in one thread
+    or two (rows split)."""
+    g = torch.Generator().manual_seed(cin + H)
+    x = _cl(torch.randn(1, cin, D, H, W, generator=g))
+    w = torch.randn(cout, cin, 3, 3, 3, generator=g) * 0.2
+    b = torch.randn(cout, generator=g)
+    conv = torch.nn.Conv3d(cin, cout, 3, padding=1)
+    conv.weight.data, conv.bias.data = w, b
+    start = torch.randn(1, cout, D, H, W, generator=g)
+    plain = torch.nn.functional.conv3d(x.double(), w.double(), b.double(), padding=1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for relu, add in ((False, False), (True, False), (False, True), (True, True)):
+            out = _cl(start.clone())
+            assert agckernel.conv_usable(conv, x)
+            agckernel.conv_planes(agckernel.plane_addresses(x), agckernel.plane_addresses(out), H, W, cin,
+                                  agckernel.conv_weights(conv), 0, D, relu=relu, add=add)
+            want = plain + start.double() if add else plain
+            want = want.clamp_min(0) if relu else want
+            torch.testing.assert_close(out.double(), want, rtol=1e-5, atol=5e-5)
+    finally:
+        torch.set_num_threads(old)
+
+
+@needs_fast_conv
+def test_conv_kernel_planes_may_lie_anywhere_and_only_the_asked_ones_are_written():
+    """Planes given by address: the input as separate tensors (as the cost volume's chunks or a
+    ring of planes), the output planes 2-4 of 7 only; the rest untouched."""
+    g = torch.Generator().manual_seed(1)
+    D, H, W = 7, 5, 15
+    x = _cl(torch.randn(1, 16, D, H, W, generator=g))
+    pieces = [x[:, :, p].clone() for p in range(D)]                    # (1, 16, H, W) each, apart
+    planes = [pc.permute(0, 2, 3, 1).contiguous() for pc in pieces]    # (1, H, W, 16): a plane's layout
+    conv = torch.nn.Conv3d(16, 16, 3, padding=1)
+    out = _cl(torch.full((1, 16, D, H, W), 7.0))
+    agckernel.conv_planes([p.data_ptr() for p in planes], agckernel.plane_addresses(out), H, W, 16,
+                          agckernel.conv_weights(conv), 2, 5)
+    with torch.no_grad():
+        want = conv(x)
+    torch.testing.assert_close(out[:, :, 2:5], want[:, :, 2:5], rtol=1e-5, atol=2e-5)
+    assert (out[:, :, :2] == 7).all() and (out[:, :, 5:] == 7).all()
+
+
+@needs_fast_conv
+@pytest.mark.parametrize("cin,cout,size_in,size_out", [(32, 16, (3, 4, 15), (6, 8, 30)),
+                                                       (32, 16, (3, 4, 15), (5, 7, 29)),
+                                                       (32, 32, (2, 7, 13), (4, 13, 26)),
+                                                       (16, 32, (1, 1, 1), (1, 2, 1)),
+                                                       (32, 16, (2, 1, 25), (3, 1, 49))])
+def test_deconv_kernel_equals_the_transposed_convolution(cin, cout, size_in, size_out):
+    """The U-Nets' compiled transposed convolution (3x3x3, stride 2, padding 1, bias), added into
+    the skip tensor and rectified: torch's at even and odd output sizes (twice the input's or
+    one less), one plane, one row, rows longer and shorter than a block."""
+    g = torch.Generator().manual_seed(cout + size_in[2])
+    x = _cl(torch.randn(1, cin, *size_in, generator=g))
+    deconv = torch.nn.ConvTranspose3d(cin, cout, 3, stride=2, padding=1)
+    skip = _cl(torch.randn(1, cout, *size_out, generator=g))
+    assert agckernel.deconv_usable(deconv, x, size_out)
+    def exact():      # the transposed convolution in float64
+        pad = [o - (2 * i - 1) for i, o in zip(size_in, size_out)]
+        return torch.nn.functional.conv_transpose3d(x.double(), deconv.weight.detach().double(),
+                                                    deconv.bias.detach().double(), stride=2, padding=1,
+                                                    output_padding=pad)
+    want = torch.relu(skip.double() + exact())
+    got = skip.clone()
+    agckernel.deconv_planes(agckernel.plane_addresses(x), agckernel.plane_addresses(got), size_in, size_out, cin,
+                            agckernel.conv_weights(deconv), 0, size_out[0], relu=True, add=True)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=5e-5)
+    plain = _cl(torch.zeros(1, cout, *size_out))              # without the sum and the ReLU
+    agckernel.deconv_planes(agckernel.plane_addresses(x), agckernel.plane_addresses(plain), size_in, size_out,
+                            cin, agckernel.conv_weights(deconv), 0, size_out[0])
+    torch.testing.assert_close(plain.double(), exact(), rtol=1e-5, atol=5e-5)
+
+
+def test_conv_kernels_are_used_only_where_they_apply():
+    conv = torch.nn.Conv3d(16, 16, 3, padding=1)
+    x = torch.randn(1, 16, 3, 4, 5)
+    assert not agckernel.conv_usable(conv, x)                              # not channels-last
+    assert not agckernel.conv_usable(copy.deepcopy(conv).double(), _cl(x).double())   # float64
+    assert not agckernel.conv_usable(torch.nn.Conv3d(16, 16, 3, padding=1, stride=2), _cl(x))
+    assert not agckernel.conv_usable(torch.nn.Conv3d(16, 8, 3, padding=1), _cl(x))    # 8 output channels
+    assert not agckernel.conv_usable(torch.nn.Conv3d(8, 16, 3, padding=1), _cl(x))    # input channels differ
+    deconv = torch.nn.ConvTranspose3d(32, 16, 3, stride=2, padding=1)
+    y = _cl(torch.randn(1, 32, 3, 4, 5))
+    assert not agckernel.deconv_usable(deconv, y, (7, 8, 10))              # more than twice the input
+    assert not agckernel.deconv_usable(deconv, y, (4, 8, 10))              # less than twice minus one
+    assert not agckernel.deconv_usable(torch.nn.ConvTranspose3d(32, 16, 3, stride=2, padding=1,
+                                                                output_padding=1), y[:, :16], (6, 8, 10))
+    if agckernel.LIB is not None and agckernel.LIB.cider_conv_fast(16):
+        assert agckernel.conv_usable(conv, _cl(x)) and agckernel.deconv_usable(deconv, y, (6, 7, 10))
+        with pytest.raises(ValueError, match="do not fit"):
+            agckernel.conv_planes([0] * 3, [0] * 2, 4, 5, 16, agckernel.conv_weights(conv), 0, 3)
+        with pytest.raises(ValueError, match="do not fit"):
+            agckernel.deconv_planes([0] * 3, [0] * 6, (3, 4, 5), (6, 8, 10), 16, agckernel.conv_weights(deconv), 0, 6)

@@ -347,6 +347,62 @@ def test_cost_chunks_are_freed_as_the_slabs_pass_them(exact_slabs, monkeypatch):
     assert all(r() is None for r in refs)
 
 
+def test_residual_block_on_the_kernel_computes_each_plane_once_and_frees_the_chunks(monkeypatch):
+    """The compiled path of ResidualBlock3D.streamed (AVX-512): each layer's planes are computed
+    once (the ring of planes keeps what the next layer reads), the cost volume's chunks are freed
+    as soon as layer 9 has passed them, and the result is the plain block's."""
+    import weakref
+    from cider_pipeline.model import agckernel
+    from cider_pipeline.model.optimize import for_inference
+    if agckernel.LIB is None or not agckernel.LIB.cider_conv_fast(16):
+        pytest.skip("no fast convolution kernel here (not built, or no AVX-512)")
+    torch.manual_seed(0)
+    model = _random_bn_stats(CIDER(PRESETS["cider"])).eval()
+    res = for_inference(model).regularization.res
+    cost = torch.randn(1, model.config.cost_channels, 24, 6, 7)
+    with torch.no_grad():
+        want = model.regularization.res(cost)
+    chunks = [c.contiguous(memory_format=torch.channels_last_3d) for c in cost.split(8, dim=2)]
+    refs = [weakref.ref(c) for c in chunks]
+    calls, real = [], agckernel.conv_planes
+
+    def spy(src, dst, H, W, cin, weights, d0, d1, relu=False, add=False):
+        calls.append((cin, add, d0, d1, [r() is not None for r in refs]))
+        return real(src, dst, H, W, cin, weights, d0, d1, relu=relu, add=add)
+
+    monkeypatch.setattr(agckernel, "conv_planes", spy)
+    holder = [chunks]
+    del chunks
+    with torch.no_grad():
+        got = res.streamed(holder, 4)
+    layer9 = [c for c in calls if c[0] == 8]
+    layer12 = [c for c in calls if c[1]]
+    rest = [c for c in calls if c[0] != 8 and not c[1]]
+    layer10, layer11 = rest[:len(rest) // 2], rest[len(rest) // 2:]
+    for layer in (layer9, layer10, layer11, layer12):      # [d0, d1) ranges that tile [0, 24) once
+        assert [c[2] for c in layer] == [0] + [c[3] for c in layer[:-1]] and layer[-1][3] == 24
+    assert [c[4] for c in layer9] == [[True] * 3] * 2 + [[False, True, True]] * 2 + [[False, False, True]] * 2
+    assert all(r() is None for r in refs)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_regularisation_on_the_kernels_for_a_batch_of_two_equals_the_plain_path():
+    """The compiled residual block and transposed convolutions (where the CPU has AVX-512) run
+    batch item by batch item: a batch of two at odd sizes against the autograd modules."""
+    from cider_pipeline.model.optimize import for_inference
+    torch.manual_seed(4)
+    model = _random_bn_stats(CIDER(PRESETS["cider"]), seed=4).eval()
+    reg = for_inference(model).regularization
+    reg.depth_slab = 5
+    cost = torch.randn(2, model.config.cost_channels, 13, 9, 11)
+    with torch.enable_grad():
+        want = [x.detach() for x in model.regularization(cost.clone().requires_grad_())]
+    with torch.no_grad():
+        got = reg([cost.clone()])
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=2e-5)
+
+
 def test_cost_volume_as_chunks_concatenates_to_the_volume():
     from cider_pipeline.model.cost_volume import build_cost_volume
     from cider_pipeline.model.geometry import depth_hypotheses

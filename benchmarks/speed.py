@@ -127,6 +127,7 @@ def child(args) -> dict:
     cost_volume.PLANE_BLOCKS = not args.no_plane_blocks
     network.PLANE_HEADS = not args.no_plane_heads
     network.FUSED_OPS = not args.no_fused_ops
+    network.PLANE_CONVS = not args.no_plane_convs
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
@@ -164,7 +165,7 @@ def child(args) -> dict:
            "conv_flops": nominal_conv_flops(model, 1, args.views, h, w, args.num_depths),
            "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
            "plane_blocks": not args.no_plane_blocks, "plane_heads": not args.no_plane_heads,
-           "fused_ops": network.FUSED_OPS,
+           "fused_ops": network.FUSED_OPS, "plane_convs": network.PLANE_CONVS,
            "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_"), "steady_malloc": steady,
            "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE")}
     res["forward_rss"] = res["peak_rss"] - base_rss
@@ -199,7 +200,8 @@ def run_child(model, size, D, args) -> dict:
     cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
            "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
            "--threads", str(args.threads)]
-    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads", "no_steady_malloc", "no_fused_ops"):
+    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads", "no_steady_malloc", "no_fused_ops",
+                 "no_plane_convs"):
         if getattr(args, flag):
             cmd.append("--" + flag.replace("_", "-"))
     if args.depth_slab is not None:
@@ -420,6 +422,9 @@ def main(argv=None) -> None:
     a.add_argument("--no-fused-ops", action="store_true",
                    help="run the streamed path's convolutions as torch modules, the ReLUs and sums as passes of "
                         "their own, as before session 10")
+    a.add_argument("--no-plane-convs", action="store_true",
+                   help="run the residual block's convolutions and the U-Nets' transposed ones in oneDNN (as "
+                        "--no-fused-ops says), not on the compiled AVX-512 kernel, as before session 11")
     a.add_argument("--depth-slab", type=int, default=None,
                    help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
                         "the network's default_depth_slab)")
@@ -444,6 +449,7 @@ def main(argv=None) -> None:
     c.add_argument("--depth-slab", type=int, default=None)
     c.add_argument("--no-steady-malloc", action="store_true")
     c.add_argument("--no-fused-ops", action="store_true")
+    c.add_argument("--no-plane-convs", action="store_true")
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace "
                                       "(CIDER_FUSION_KERNEL=0 in the environment: our numpy path)")
     f.add_argument("workspace")

@@ -297,8 +297,9 @@ CIDER_EXPORT int cider_head_conv(const float *x, int64_t D, int64_t H, int64_t W
  * AVX-512 only (cider_conv_fast).  The output channels are one or two 16-lane registers per
  * voxel; 12 voxels of a row accumulate at once, and each input value, broadcast once, serves the
  * three column taps.  The rows run outermost and the planes inside them, so that the few input
- * rows a row of every plane of the call reads stay in the L2 cache (2.7 x fewer misses than plane
- * by plane: about 280 against 160 GFLOP/s at 400 x 300 on two cores). */
+ * rows that a row of every plane of the call reads stay in the L2 cache: for one 16-channel layer
+ * of 14 planes of 400 x 300 on two cores, 283-295 GFLOP/s against 157-162 plane by plane (oneDNN:
+ * 204-209 in the same script). */
 #define CONV_NB 12
 #define CONV_FLAG_RELU 1
 #define CONV_FLAG_ADD 2

@@ -149,6 +149,9 @@ def child(args) -> dict:
     steady = False if args.no_steady_malloc else steady_malloc_for(model.config, h // 4, w // 4,
                                                                    args.num_depths, args.views)
     run(synthetic_input(160, 128, args.views), 16)          # warm-up: oneDNN primitives, allocator
+    # the matmul rate in this process just before and after the timed forwards: the machine's speed
+    # can change during a grid of several minutes (other jobs on shared cores)
+    own_rate0 = matmul_rate(device=args.device, threads=args.threads)
     inp = synthetic_input(w, h, args.views)
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -169,6 +172,7 @@ def child(args) -> dict:
            "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_"), "steady_malloc": steady,
            "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE")}
     res["forward_rss"] = res["peak_rss"] - base_rss
+    res["own_matmul_gflops_before_after"] = [own_rate0, matmul_rate(device=args.device, threads=args.threads)]
     if dev.type == "cuda":
         res["peak_gpu"] = torch.cuda.max_memory_allocated()
         res["forward_gpu"] = res["peak_gpu"] - base
@@ -243,6 +247,7 @@ def inference(args) -> dict:
     for r in rows:
         if "gflops" in r:
             r["share_of_matmul"] = r["gflops"] / rate
+            r["share_of_own_matmul"] = r["gflops"] / (sum(r["own_matmul_gflops_before_after"]) / 2)
     return {"matmul_gflops": rate, "matmul_gflops_before_after": [rate0, rate1], "rows": rows,
             "views": args.views, "device": args.device}
 
@@ -252,18 +257,19 @@ def print_inference(res: dict) -> None:
     print(f"float32 matmul 4096^2: {res['matmul_gflops']:.1f} GFLOP/s "
           f"(before {res['matmul_gflops_before_after'][0]:.1f}, after {res['matmul_gflops_before_after'][1]:.1f})")
     print("| model | size | D | N | time s | x Base | peak RSS GiB | x Base | forward GiB | x Base | "
-          "conv GFLOP | GFLOP/s | share of matmul |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "conv GFLOP | GFLOP/s | share of matmul | share of its own matmul |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in res["rows"]:
         if "error" in r:
-            print(f"| {r['model']} | {r['size']} | {r['num_depths']} | | error: {r['error'][:80]} |||||||||")
+            print(f"| {r['model']} | {r['size']} | {r['num_depths']} | | error: {r['error'][:80]} ||||||||||")
             continue
         def ratio(k):
             return f"{r[k]:.2f}" if k in r else "-"
         print(f"| {r['model']} | {r['size']} | {r['num_depths']} | {r['views']} | {r['seconds']:.1f} | "
               f"{ratio('time_vs_base')} | {r['peak_rss'] / gb:.2f} | {ratio('peak_vs_base')} | "
               f"{r['forward_rss'] / gb:.2f} | {ratio('forward_vs_base')} | {r['conv_flops'] / 1e9:.0f} | "
-              f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % |")
+              f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % | "
+              f"{100 * r.get('share_of_own_matmul', 0):.0f} % |")
 
 
 def _eval_cloud(ply, ws, gt, images, masks):

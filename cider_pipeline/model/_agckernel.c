@@ -307,30 +307,45 @@ CIDER_EXPORT int cider_head_conv(const float *x, int64_t D, int64_t H, int64_t W
 #ifdef CIDER_X86_VERSIONS
 #define CONV_TARGET __attribute__((target("avx512f")))
 
+/* the accumulators of n voxels (n a constant): the bias, plus the output where CONV_FLAG_ADD for
+ * the first nvalid voxels (those that exist) */
 static INLINE CONV_TARGET void conv_init(__m512 *acc, const float *bias, const float *o, int64_t os, int flags,
-                                         const int nb, const int NV)
+                                         const int n, int nvalid, const int NV)
 {
 #pragma GCC unroll 24
-    for (int j = 0; j < nb; j++)
+    for (int j = 0; j < n; j++)
 #pragma GCC unroll 2
         for (int v = 0; v < NV; v++) {
             const __m512 b = bias ? _mm512_loadu_ps(bias + 16 * v) : _mm512_setzero_ps();
-            acc[j * NV + v] = (flags & CONV_FLAG_ADD) ? _mm512_add_ps(_mm512_loadu_ps(o + j * os + 16 * v), b) : b;
+            acc[j * NV + v] = (flags & CONV_FLAG_ADD) && j < nvalid ? _mm512_add_ps(_mm512_loadu_ps(o + j * os + 16 * v), b) : b;
         }
 }
 
-static INLINE CONV_TARGET void conv_store(const __m512 *acc, float *o, int64_t os, int flags, const int nb,
-                                          const int NV)
+/* the first nvalid of n voxels stored, rectified where CONV_FLAG_RELU */
+static INLINE CONV_TARGET void conv_store(const __m512 *acc, float *o, int64_t os, int flags, const int n,
+                                          int nvalid, const int NV)
 {
 #pragma GCC unroll 24
-    for (int j = 0; j < nb; j++)
+    for (int j = 0; j < n; j++)
+        if (j < nvalid)
 #pragma GCC unroll 2
-        for (int v = 0; v < NV; v++) {
-            __m512 a = acc[j * NV + v];
-            if (flags & CONV_FLAG_RELU)
-                a = _mm512_max_ps(a, _mm512_setzero_ps());
-            _mm512_storeu_ps(o + j * os + 16 * v, a);
-        }
+            for (int v = 0; v < NV; v++) {
+                __m512 a = acc[j * NV + v];
+                if (flags & CONV_FLAG_RELU)
+                    a = _mm512_max_ps(a, _mm512_setzero_ps());
+                _mm512_storeu_ps(o + j * os + 16 * v, a);
+            }
+}
+
+/* the three column taps' weights for input channel ci of one (depth, row) tap: wk[kw][v] */
+static INLINE CONV_TARGET void conv_column_taps(__m512 wk[3][2], const float *wp, int64_t Cin, int64_t ci,
+                                                int64_t Co, const int NV)
+{
+#pragma GCC unroll 3
+    for (int kw = 0; kw < 3; kw++)
+#pragma GCC unroll 2
+        for (int v = 0; v < NV; v++)
+            wk[kw][v] = _mm512_loadu_ps(wp + (kw * Cin + ci) * Co + 16 * v);
 }
 
 /* nb voxels, voxel j reading its planes pl[kd] at offset off + j js (in floats) and writing
@@ -341,7 +356,7 @@ static INLINE CONV_TARGET void conv_block(const float *const pl[3], int64_t off,
 {
     __m512 acc[2 * CONV_NB];
     const int64_t Co = 16 * NV;
-    conv_init(acc, bias, o, os, flags, nb, NV);
+    conv_init(acc, bias, o, os, flags, nb, nb, NV);
     for (int kd = 0; kd < 3; kd++) {
         if (!pl[kd])
             continue;
@@ -362,7 +377,7 @@ static INLINE CONV_TARGET void conv_block(const float *const pl[3], int64_t off,
                 }
             }
     }
-    conv_store(acc, o, os, flags, nb, NV);
+    conv_store(acc, o, os, flags, nb, nb, NV);
 }
 
 /* nb consecutive voxels of a row, all three column taps inside: input column i of the block
@@ -373,7 +388,7 @@ static INLINE CONV_TARGET void conv_row(const float *const pl[3], int64_t off, i
 {
     __m512 acc[2 * CONV_NB];
     const int64_t Co = 16 * NV;
-    conv_init(acc, bias, o, Co, flags, nb, NV);
+    conv_init(acc, bias, o, Co, flags, nb, nb, NV);
     for (int kd = 0; kd < 3; kd++) {
         if (!pl[kd])
             continue;
@@ -382,11 +397,7 @@ static INLINE CONV_TARGET void conv_row(const float *const pl[3], int64_t off, i
             const float *wp = wt + (kd * 3 + kh) * 3 * Cin * Co;
             for (int64_t ci = 0; ci < Cin; ci++) {
                 __m512 wk[3][2];
-#pragma GCC unroll 3
-                for (int kw = 0; kw < 3; kw++)
-#pragma GCC unroll 2
-                    for (int v = 0; v < NV; v++)
-                        wk[kw][v] = _mm512_loadu_ps(wp + (kw * Cin + ci) * Co + 16 * v);
+                conv_column_taps(wk, wp, Cin, ci, Co, NV);
 #pragma GCC unroll 26
                 for (int i = 0; i < nb + 2; i++) {
                     const __m512 x = _mm512_set1_ps(p[i * Cin + ci]);
@@ -400,7 +411,7 @@ static INLINE CONV_TARGET void conv_row(const float *const pl[3], int64_t off, i
             }
         }
     }
-    conv_store(acc, o, Co, flags, nb, NV);
+    conv_store(acc, o, Co, flags, nb, nb, NV);
 }
 
 /* nb as a constant, so that the accumulators stay in registers */
@@ -524,23 +535,13 @@ static INLINE CONV_TARGET void deconv_row(const float *const *rows, int nrows, c
     __m512 acc[24];
     const int64_t Co = 16 * NV;
     const int has_next = m0 + nb < Win;  /* input column m0 + nb exists (the last odd voxel's tap 0) */
-#pragma GCC unroll 24
-    for (int j = 0; j < 2 * nb; j++)
-#pragma GCC unroll 2
-        for (int v = 0; v < NV; v++) {
-            const __m512 b = bias ? _mm512_loadu_ps(bias + 16 * v) : _mm512_setzero_ps();
-            acc[j * NV + v] = (flags & CONV_FLAG_ADD) && j < nout ? _mm512_add_ps(_mm512_loadu_ps(o + j * Co + 16 * v), b) : b;
-        }
+    conv_init(acc, bias, o, Co, flags, 2 * nb, nout, NV);
     for (int r = 0; r < nrows; r++) {
         const float *p = rows[r] + m0 * Cin;
         const float *wp = wt + taps[r] * 3 * Cin * Co;  /* taps[r] = kd * 3 + kh */
         for (int64_t ci = 0; ci < Cin; ci++) {
             __m512 wk[3][2];
-#pragma GCC unroll 3
-            for (int kw = 0; kw < 3; kw++)
-#pragma GCC unroll 2
-                for (int v = 0; v < NV; v++)
-                    wk[kw][v] = _mm512_loadu_ps(wp + (kw * Cin + ci) * Co + 16 * v);
+            conv_column_taps(wk, wp, Cin, ci, Co, NV);
 #pragma GCC unroll 13
             for (int i = 0; i <= nb; i++) {
                 if (i == nb && !has_next)
@@ -558,16 +559,7 @@ static INLINE CONV_TARGET void deconv_row(const float *const *rows, int nrows, c
             }
         }
     }
-#pragma GCC unroll 24
-    for (int j = 0; j < 2 * nb; j++)
-        if (j < nout)
-#pragma GCC unroll 2
-            for (int v = 0; v < NV; v++) {
-                __m512 a = acc[j * NV + v];
-                if (flags & CONV_FLAG_RELU)
-                    a = _mm512_max_ps(a, _mm512_setzero_ps());
-                _mm512_storeu_ps(o + j * Co + 16 * v, a);
-            }
+    conv_store(acc, o, Co, flags, 2 * nb, nout, NV);
 }
 
 #define DECONV_ROW(n) deconv_row(rows, nrows, taps, m0, Win, Cin, wt, bias, o, nout, flags, n, NV)

@@ -219,15 +219,27 @@ def conv_planes(src: Sequence[int], dst: Sequence[int], H: int, W: int, cin: int
     D, cout = len(src), wt.shape[-1]
     if len(dst) != D or tuple(wt.shape) != (27, cin, cout) or wt.dtype != torch.float32 or not 0 <= d0 <= d1 <= D:
         raise ValueError("conv_planes: planes, weights or plane range do not fit")
-    ins, outs = (ctypes.c_void_p * D)(*src), (ctypes.c_void_p * D)(*dst)
-    b = None if bias is None else bias.data_ptr()
-    flags = (1 if relu else 0) | (2 if add else 0)
-    threads = max(1, min(torch.get_num_threads(), H))
+    ins, outs, b, flags = _plane_args(src, dst, bias, relu, add)
+    _rows_in_threads(H, lambda h0, h1: LIB.cider_conv3(ins, D, H, W, cin, cout, wt.data_ptr(), b, outs, d0, d1,
+                                                       h0, h1, flags),
+                     f"conv kernel: {cout} output channels not supported here")
+
+
+def _plane_args(src: Sequence[int], dst: Sequence[int], bias: Tensor | None, relu: bool, add: bool) -> tuple:
+    """The C arrays of plane addresses, the bias's address and the flags of a kernel call."""
+    return ((ctypes.c_void_p * len(src))(*src), (ctypes.c_void_p * len(dst))(*dst),
+            None if bias is None else bias.data_ptr(), (1 if relu else 0) | (2 if add else 0))
+
+
+def _rows_in_threads(rows: int, call, error: str) -> None:
+    """``call(h0, h1)`` for ``torch.get_num_threads()`` ranges of the output rows, in threads;
+    a non-zero return raises ``ValueError(error)``."""
+    threads = max(1, min(torch.get_num_threads(), rows))
 
     def run(i):
-        h0, h1 = H * i // threads, H * (i + 1) // threads
-        if h1 > h0 and LIB.cider_conv3(ins, D, H, W, cin, cout, wt.data_ptr(), b, outs, d0, d1, h0, h1, flags):
-            raise ValueError(f"conv kernel: {cout} output channels not supported here")
+        h0, h1 = rows * i // threads, rows * (i + 1) // threads
+        if h1 > h0 and call(h0, h1):
+            raise ValueError(error)
 
     _run_all(run, list(range(threads)), threads)
 
@@ -260,18 +272,10 @@ def deconv_planes(src: Sequence[int], dst: Sequence[int], size_in: Sequence[int]
     if len(src) != Di or len(dst) != Do or tuple(wt.shape) != (27, cin, cout) or wt.dtype != torch.float32 \
             or not 0 <= d0 <= d1 <= Do or not all(2 * i - 1 <= o <= 2 * i for i, o in zip(size_in, size_out)):
         raise ValueError("deconv_planes: planes, weights or plane range do not fit")
-    ins, outs = (ctypes.c_void_p * Di)(*src), (ctypes.c_void_p * Do)(*dst)
-    b = None if bias is None else bias.data_ptr()
-    flags = (1 if relu else 0) | (2 if add else 0)
-    threads = max(1, min(torch.get_num_threads(), Ho))
-
-    def run(i):
-        h0, h1 = Ho * i // threads, Ho * (i + 1) // threads
-        if h1 > h0 and LIB.cider_deconv3(ins, Di, Hi, Wi, cin, cout, wt.data_ptr(), b, outs, Do, Ho, Wo,
-                                         d0, d1, h0, h1, flags):
-            raise ValueError("deconv kernel: these sizes or channels are not supported here")
-
-    _run_all(run, list(range(threads)), threads)
+    ins, outs, b, flags = _plane_args(src, dst, bias, relu, add)
+    _rows_in_threads(Ho, lambda h0, h1: LIB.cider_deconv3(ins, Di, Hi, Wi, cin, cout, wt.data_ptr(), b, outs,
+                                                          Do, Ho, Wo, d0, d1, h0, h1, flags),
+                     "deconv kernel: these sizes or channels are not supported here")
 
 
 def plane_addresses(x: Tensor, b: int = 0) -> list[int]:

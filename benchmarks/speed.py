@@ -200,14 +200,28 @@ def matmul_rate(n: int = 4096, device: str = "cpu", threads: int = 0, repeats: i
     return 2 * n ** 3 / best / 1e9
 
 
+#: the on / off switches of `speed.py inference` that each child takes as given: flag -> help
+CHILD_SWITCHES = {
+    "--no-channels-last": "keep the regularisation's weights and activations in the contiguous layout",
+    "--no-plane-blocks": "warp each view's planes as one batch element (grid_sample on one thread), as before "
+                         "session 7",
+    "--no-plane-heads": "run the output heads as 3D convolutions, as before session 7",
+    "--no-fused-ops": "run the streamed path's convolutions as torch modules, the ReLUs and sums as passes of "
+                      "their own, as before session 10",
+    "--no-plane-convs": "run the residual block's convolutions and the U-Nets' transposed ones in oneDNN (as "
+                        "--no-fused-ops says), not on the compiled AVX-512 kernel, as before session 11",
+    "--no-steady-malloc": "leave glibc's mmap threshold to glibc even for large forwards (cider depth fixes it "
+                          "at 8 MiB above depth.STEADY_MALLOC_BYTES; the peak then varies from run to run)",
+}
+
+
 def run_child(model, size, D, args) -> dict:
     cmd = [sys.executable, __file__, "_child", "--model", model, "--size", size, "--num-depths", str(D),
            "--views", str(args.views), "--device", args.device, "--repeats", str(args.repeats),
            "--threads", str(args.threads)]
-    for flag in ("no_channels_last", "no_plane_blocks", "no_plane_heads", "no_steady_malloc", "no_fused_ops",
-                 "no_plane_convs"):
-        if getattr(args, flag):
-            cmd.append("--" + flag.replace("_", "-"))
+    for flag in CHILD_SWITCHES:
+        if getattr(args, flag[2:].replace("-", "_")):
+            cmd.append(flag)
     if args.depth_slab is not None:
         cmd += ["--depth-slab", str(args.depth_slab)]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -270,6 +284,56 @@ def print_inference(res: dict) -> None:
               f"{r['forward_rss'] / gb:.2f} | {ratio('forward_vs_base')} | {r['conv_flops'] / 1e9:.0f} | "
               f"{r['gflops']:.1f} | {100 * r.get('share_of_matmul', 0):.0f} % | "
               f"{100 * r.get('share_of_own_matmul', 0):.0f} % |")
+
+
+def phases(args) -> dict:
+    """Where one CIDER forward's time goes, in this process: the stages' wall times (methods of the
+    model wrapped with timers), ``--repeats`` forwards after a warm-up, with or without the
+    compiled plane convolutions (``--no-plane-convs``)."""
+    import torch
+
+    from cider_pipeline.depth import steady_malloc_for
+    from cider_pipeline.model import CIDER, PRESETS, network
+    from cider_pipeline.model.optimize import for_inference
+
+    network.PLANE_CONVS = not args.no_plane_convs
+    w, h = (int(x) for x in args.size.split("x"))
+    torch.manual_seed(0)
+    model = for_inference(CIDER(PRESETS["cider"]).eval())
+    steady_malloc_for(model.config, h // 4, w // 4, args.num_depths, args.views)
+    reg = model.regularization
+    spent: dict = {}
+
+    def timed(obj, name, key):
+        f = getattr(obj, name)
+
+        def g(*a, **k):
+            t0 = time.perf_counter()
+            out = f(*a, **k)
+            spent[key] = spent.get(key, 0.0) + time.perf_counter() - t0
+            return out
+        setattr(obj, name, g)
+
+    timed(model.feature, "forward", "features")
+    timed(model, "cost_volume", "features + cost volume")
+    timed(reg.res, "streamed", "residual block")
+    for i, u in enumerate(reg.unets):
+        timed(u, "streamed", f"U-Net {i + 1}")
+        timed(u.conv6, "add_relu_into", f"U-Net {i + 1} full-resolution transposed layer")
+    timed(network, "head_by_planes", "heads")
+    inp = synthetic_input(w, h, args.views)
+    runs = []
+    with torch.inference_mode():
+        model(*synthetic_input(160, 128, args.views), 16)          # warm-up
+        for _ in range(args.repeats):
+            spent.clear()
+            t0 = time.perf_counter()
+            model(*inp, args.num_depths)
+            runs.append({"total": time.perf_counter() - t0, **spent})
+    for r in runs:
+        print(" | ".join(f"{k} {v:.2f} s" for k, v in r.items()))
+    return {"size": args.size, "num_depths": args.num_depths, "views": args.views,
+            "plane_convs": network.PLANE_CONVS, "threads": torch.get_num_threads(), "runs": runs}
 
 
 def _eval_cloud(ply, ws, gt, images, masks):
@@ -416,30 +480,17 @@ def main(argv=None) -> None:
     a.add_argument("--repeats", type=int, default=1)
     a.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     a.add_argument("--device", default="cpu")
-    a.add_argument("--no-channels-last", action="store_true")
-    a.add_argument("--no-plane-blocks", action="store_true",
-                   help="warp each view's planes as one batch element (grid_sample on one thread), as before "
-                        "session 7")
-    a.add_argument("--no-plane-heads", action="store_true",
-                   help="run the output heads as 3D convolutions, as before session 7")
+    for flag, text in CHILD_SWITCHES.items():
+        a.add_argument(flag, action="store_true", help=text)
     a.add_argument("--huge-pages", action="store_true",
                    help="run the children with THP_MEM_ALLOC_ENABLE=1 (PyTorch's transparent huge pages; faster "
                         "here in a fresh process, slower in a whole `cider depth` run: docs/BENCHMARKS.md)")
-    a.add_argument("--no-fused-ops", action="store_true",
-                   help="run the streamed path's convolutions as torch modules, the ReLUs and sums as passes of "
-                        "their own, as before session 10")
-    a.add_argument("--no-plane-convs", action="store_true",
-                   help="run the residual block's convolutions and the U-Nets' transposed ones in oneDNN (as "
-                        "--no-fused-ops says), not on the compiled AVX-512 kernel, as before session 11")
     a.add_argument("--depth-slab", type=int, default=None,
                    help="depth planes per slab of the streamed regularisation (0: not streamed; default: "
                         "the network's default_depth_slab)")
     a.add_argument("--fixed-mmap", action="store_true",
                    help="run the children with MALLOC_MMAP_THRESHOLD_=1048576 (glibc's threshold fixed at 1 MiB: "
                         "the same peak in every run; docs/BENCHMARKS.md)")
-    a.add_argument("--no-steady-malloc", action="store_true",
-                   help="leave glibc's mmap threshold to glibc even for large forwards (cider depth fixes it "
-                        "at 8 MiB above depth.STEADY_MALLOC_BYTES; the peak then varies from run to run)")
     a.add_argument("--out", default=None, help="JSON output path")
     c = sub.add_parser("_child")
     c.add_argument("--model")
@@ -449,13 +500,16 @@ def main(argv=None) -> None:
     c.add_argument("--repeats", type=int, default=1)
     c.add_argument("--threads", type=int, default=0)
     c.add_argument("--device", default="cpu")
-    c.add_argument("--no-channels-last", action="store_true")
-    c.add_argument("--no-plane-blocks", action="store_true")
-    c.add_argument("--no-plane-heads", action="store_true")
+    for flag in CHILD_SWITCHES:
+        c.add_argument(flag, action="store_true")
     c.add_argument("--depth-slab", type=int, default=None)
-    c.add_argument("--no-steady-malloc", action="store_true")
-    c.add_argument("--no-fused-ops", action="store_true")
-    c.add_argument("--no-plane-convs", action="store_true")
+    ph = sub.add_parser("phases", help="where one CIDER forward's time goes, stage by stage (in this process)")
+    ph.add_argument("--size", default="1600x1200")
+    ph.add_argument("--num-depths", type=int, default=192)
+    ph.add_argument("--views", type=int, default=5)
+    ph.add_argument("--repeats", type=int, default=2)
+    ph.add_argument("--no-plane-convs", action="store_true", help=CHILD_SWITCHES["--no-plane-convs"])
+    ph.add_argument("--out", default=None, help="JSON output path")
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace "
                                       "(CIDER_FUSION_KERNEL=0 in the environment: our numpy path)")
     f.add_argument("workspace")
@@ -489,6 +543,8 @@ def main(argv=None) -> None:
     if args.cmd == "inference":
         res = inference(args)
         print_inference(res)
+    elif args.cmd == "phases":
+        res = phases(args)
     elif args.cmd == "fusion":
         res = fusion(args)
     elif args.cmd == "sfm":

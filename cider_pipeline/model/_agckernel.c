@@ -7,7 +7,8 @@
  * test_agckernel.py: equal to it within float32 rounding).
  *
  * Also the U-Nets' fused skip sum and ReLU (cider_add_relu_rows), the output heads
- * (cider_head_conv) and the residual block's convolutions (cider_conv3), at the end.
+ * (cider_head_conv), the residual block's convolutions (cider_conv3) and the U-Nets' transposed
+ * convolutions (cider_deconv3), at the end.
  *
  * Built by setup.py as an optional extension, loaded with ctypes (which releases the GIL:
  * threads take blocks of planes).  No Python headers needed.
@@ -532,7 +533,7 @@ static INLINE CONV_TARGET void deconv_row(const float *const *rows, int nrows, c
                                           int64_t Win, int64_t Cin, const float *wt, const float *bias,
                                           float *o, int nout, int flags, const int nb, const int NV)
 {
-    __m512 acc[24];
+    __m512 acc[2 * CONV_NB];  /* 2 nb x NV <= 24 */
     const int64_t Co = 16 * NV;
     const int has_next = m0 + nb < Win;  /* input column m0 + nb exists (the last odd voxel's tap 0) */
     conv_init(acc, bias, o, Co, flags, 2 * nb, nout, NV);

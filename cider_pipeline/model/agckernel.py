@@ -33,11 +33,11 @@ def load():
         lib.cider_add_relu_rows.argtypes = [_P, _P, _I, _I, _I, _I, _I, _I, _I]
         lib.cider_add_relu_rows.restype = None
         lib.cider_agc_set_isa.argtypes = [ctypes.c_int]
+        lib.cider_agc_set_isa.restype = ctypes.c_int
         lib.cider_head_fast.argtypes = [_I]
         lib.cider_head_fast.restype = ctypes.c_int
         lib.cider_head_conv.argtypes = [_P, _I, _I, _I, _I, _P, _P, _I, _I]
         lib.cider_head_conv.restype = ctypes.c_int
-        lib.cider_agc_set_isa.restype = ctypes.c_int
         lib.cider_conv_fast.argtypes = [_I]
         lib.cider_conv_fast.restype = ctypes.c_int
         lib.cider_conv3.argtypes = [_P, _I, _I, _I, _I, _I, _P, _P, _P, _I, _I, _I, _I, ctypes.c_int]
@@ -140,16 +140,9 @@ def add_relu_rows(dst: Tensor, src: Tensor) -> None:
         return
     n0, n1, L = dst.shape
     es = dst.element_size()
-    threads = max(1, min(torch.get_num_threads(), n0))
-    parts = [(n0 * i // threads, n0 * (i + 1) // threads) for i in range(threads)]
-
-    def run(part):
-        a, e = part
-        if e > a:
-            LIB.cider_add_relu_rows(dst.data_ptr() + a * dst.stride(0) * es, src.data_ptr() + a * src.stride(0) * es,
-                                    e - a, n1, L, dst.stride(0), dst.stride(1), src.stride(0), src.stride(1))
-
-    _run_all(run, parts, threads)
+    _rows_in_threads(n0, lambda a, e: LIB.cider_add_relu_rows(
+        dst.data_ptr() + a * dst.stride(0) * es, src.data_ptr() + a * src.stride(0) * es,
+        e - a, n1, L, dst.stride(0), dst.stride(1), src.stride(0), src.stride(1)), "add_relu_rows failed")
 
 
 def head_usable(x: Tensor, weight: Tensor) -> bool:
@@ -171,15 +164,9 @@ def head_conv(x: Tensor, weight: Tensor) -> Tensor:
     B, C, D, H, W = x.shape
     w = weight[0].permute(1, 2, 3, 0).contiguous()          # (3, 3, 3, C): depth, row, column taps
     out = torch.empty((B, D, H, W), dtype=x.dtype)
-    threads = max(1, min(torch.get_num_threads(), D))
-    tasks = [(b, D * i // threads, D * (i + 1) // threads) for b in range(B) for i in range(threads)]
-
-    def run(task):
-        b, d0, d1 = task
-        if d1 > d0:
-            LIB.cider_head_conv(x[b].data_ptr(), D, H, W, C, w.data_ptr(), out[b].data_ptr(), d0, d1)
-
-    _run_all(run, tasks, threads)
+    for b in range(B):
+        _rows_in_threads(D, lambda d0, d1: LIB.cider_head_conv(x[b].data_ptr(), D, H, W, C, w.data_ptr(),
+                                                               out[b].data_ptr(), d0, d1), "head kernel failed")
     return out
 
 
@@ -232,8 +219,8 @@ def _plane_args(src: Sequence[int], dst: Sequence[int], bias: Tensor | None, rel
 
 
 def _rows_in_threads(rows: int, call, error: str) -> None:
-    """``call(h0, h1)`` for ``torch.get_num_threads()`` ranges of the output rows, in threads;
-    a non-zero return raises ``ValueError(error)``."""
+    """``call(h0, h1)`` for ``torch.get_num_threads()`` consecutive ranges of ``rows`` rows (or
+    planes), in threads; a non-zero return (None counts as zero) raises ``ValueError(error)``."""
     threads = max(1, min(torch.get_num_threads(), rows))
 
     def run(i):

@@ -242,8 +242,7 @@ class ResidualBlock3D(nn.Module):
     def _kernel_usable(self, x: "_Planes") -> bool:
         """Whether :meth:`streamed` runs on the compiled kernel for ``x`` (see
         :meth:`_streamed_by_planes`): BatchNorm folded, every chunk channels-last 3D."""
-        if not (PLANE_CONVS and all(isinstance(m, (nn.Identity, nn.ReLU)) for layer in self._layers()
-                                  for m in list(layer)[1:])):
+        if not (PLANE_CONVS and all(_folded_relu(layer) is not None for layer in self._layers())):
             return False
         y = x.chunks[0].new_empty((1, self.conv10[0].out_channels, 1, 1, 1))     # layers 10-12 read y
         return all(agckernel.conv_usable(self.conv9[0], ch) for ch in x.chunks) \
@@ -259,21 +258,17 @@ class ResidualBlock3D(nn.Module):
         and nothing is copied."""
         B, cin, D, H, W = x.shape
         c = self.conv10[0].out_channels
-        es = torch.finfo(x.dtype).bits // 8
         y = torch.empty((B, c, D, H, W), dtype=x.dtype, device=x.device, memory_format=torch.channels_last_3d)
         bounds = _slab_bounds(D, step)
-        ring = torch.empty((max(d1 - d0 for d0, d1 in bounds) + 2, H, W, c), dtype=x.dtype, device=x.device)
+        ring = torch.empty((1, c, max(d1 - d0 for d0, d1 in bounds) + 2, H, W), dtype=x.dtype, device=x.device,
+                           memory_format=torch.channels_last_3d)
+        slots = agckernel.plane_addresses(ring)
+        ring_at = [slots[p % len(slots)] for p in range(D)]       # plane p in slot p mod the ring's size
         weights = [agckernel.conv_weights(layer[0]) for layer in self._layers()]
-        relu = [any(isinstance(m, nn.ReLU) for m in list(layer)[1:]) for layer in self._layers()]
-        starts = [e - ch.shape[2] for ch, e in zip(x.chunks, x.ends)]
-        ring_at = [ring.data_ptr() + (p % ring.shape[0]) * ring.stride(0) * es for p in range(D)]
+        relu = [_folded_relu(layer) for layer in self._layers()]
         for b in range(B):
-            def x_at(p):
-                i = next(i for i, e in enumerate(x.ends) if e > p)
-                ch = x.chunks[i]
-                return ch.data_ptr() + (b * ch.stride(0) + (p - starts[i]) * ch.stride(2)) * es
-            x_ptrs = [x_at(p) for p in range(D)]
-            y_at = [y.data_ptr() + (b * y.stride(0) + p * y.stride(2)) * es for p in range(D)]
+            x_ptrs = [a for ch in x.chunks for a in agckernel.plane_addresses(ch, b)]
+            y_at = agckernel.plane_addresses(y, b)
             for src, layers in ((x_ptrs, (0, 1)), (y_at, (2, 3))):
                 i, j = layers
                 done = 0                              # ring planes computed so far
@@ -491,6 +486,15 @@ class _Planes:
                 self.chunks[i] = None
 
 
+def _folded_relu(layer: nn.Module) -> Optional[bool]:
+    """For a :class:`ConvBn3d` (or a bare convolution) whose BatchNorm is folded (only a ReLU or
+    nothing after the convolution): whether a ReLU follows; None if other modules follow."""
+    rest = list(layer)[1:] if isinstance(layer, nn.Sequential) else []
+    if not all(isinstance(m, (nn.Identity, nn.ReLU)) for m in rest):
+        return None
+    return any(isinstance(m, nn.ReLU) for m in rest)
+
+
 def _conv(layer: nn.Module, x: Tensor, depth_pad: Optional[int] = None, into: Optional[Tensor] = None) -> Tensor:
     """``layer(x)`` for a :class:`ConvBn3d` (or a bare ``Conv3d``), with depth padding
     ``depth_pad`` instead of the convolution's own; with ``into``: ``into += layer(x)`` in place.
@@ -504,9 +508,8 @@ def _conv(layer: nn.Module, x: Tensor, depth_pad: Optional[int] = None, into: Op
     pad = list(conv.padding)
     if depth_pad is not None:
         pad[0] = depth_pad
-    if _onednn_fused(x) and isinstance(conv, nn.Conv3d) \
-            and all(isinstance(m, (nn.Identity, nn.ReLU)) for m in rest):
-        relu = any(isinstance(m, nn.ReLU) for m in rest)
+    relu = _folded_relu(layer)
+    if _onednn_fused(x) and isinstance(conv, nn.Conv3d) and relu is not None:
         args = (conv.weight, conv.bias, pad, list(conv.stride), list(conv.dilation), conv.groups)
         if into is not None and not relu and into.is_contiguous(memory_format=torch.channels_last_3d) \
                 and x.is_contiguous(memory_format=torch.channels_last_3d):

@@ -336,6 +336,50 @@ def phases(args) -> dict:
             "plane_convs": network.PLANE_CONVS, "threads": torch.get_num_threads(), "runs": runs}
 
 
+def conv_layer(args) -> dict:
+    """One residual-block convolution (3x3x3, ``--cin`` to ``--cout`` channels, ReLU) over
+    ``--planes`` planes of the 1/4 feature size of ``--size``: the compiled kernel
+    (``agckernel.conv_planes``, AVX-512 only) against oneDNN's fused operator
+    (``network._conv``), each into a fresh output tensor and into one written before; the fastest
+    of ``--repeats``, alternating, in this process."""
+    import torch
+
+    from cider_pipeline.model import agckernel, network
+
+    w, h = (int(x) // 4 for x in args.size.split("x"))
+    x = torch.randn(1, args.cin, args.planes, h, w).contiguous(memory_format=torch.channels_last_3d)
+    layer = torch.nn.Sequential(torch.nn.Conv3d(args.cin, args.cout, 3, padding=1), torch.nn.ReLU()).to(
+        memory_format=torch.channels_last_3d)
+    if not agckernel.conv_usable(layer[0], x):
+        raise SystemExit("speed.py conv: the compiled kernel has no fast version here (not built, or no AVX-512)")
+    weights = agckernel.conv_weights(layer[0])
+    reused = torch.empty((1, args.cout, args.planes, h, w)).contiguous(memory_format=torch.channels_last_3d)
+    reused.zero_()
+
+    def kernel(out=None):
+        out = torch.empty_like(reused) if out is None else out
+        agckernel.conv_planes(agckernel.plane_addresses(x), agckernel.plane_addresses(out), h, w, args.cin,
+                              weights, 0, args.planes, relu=True)
+
+    cases = {"kernel, fresh output": kernel, "kernel, output written before": lambda: kernel(reused),
+             "oneDNN, fresh output": lambda: network._conv(layer, x)}
+    best = {k: float("inf") for k in cases}
+    with torch.inference_mode():
+        for fn in cases.values():
+            fn()                                                       # warm-up
+        for _ in range(args.repeats):
+            for k, fn in cases.items():
+                t0 = time.perf_counter()
+                fn()
+                best[k] = min(best[k], time.perf_counter() - t0)
+    flops = 2 * 27 * args.cin * args.cout * args.planes * h * w
+    print(f"| {args.cin} -> {args.cout} channels, {args.planes} planes of {w}x{h} | s | GFLOP/s |\n|---|---|---|")
+    for k, v in best.items():
+        print(f"| {k} | {v:.4f} | {flops / v / 1e9:.0f} |")
+    return {"size": args.size, "cin": args.cin, "cout": args.cout, "planes": args.planes, "flops": flops,
+            "threads": torch.get_num_threads(), "best_s": best}
+
+
 def _eval_cloud(ply, ws, gt, images, masks):
     from cider_pipeline import evaluate
 
@@ -510,6 +554,13 @@ def main(argv=None) -> None:
     ph.add_argument("--repeats", type=int, default=2)
     ph.add_argument("--no-plane-convs", action="store_true", help=CHILD_SWITCHES["--no-plane-convs"])
     ph.add_argument("--out", default=None, help="JSON output path")
+    cv = sub.add_parser("conv", help="one residual-block convolution: the compiled kernel against oneDNN")
+    cv.add_argument("--size", default="1600x1200", help="input WxH; the layer runs at 1/4 of it")
+    cv.add_argument("--planes", type=int, default=14)
+    cv.add_argument("--cin", type=int, default=16)
+    cv.add_argument("--cout", type=int, default=16)
+    cv.add_argument("--repeats", type=int, default=3)
+    cv.add_argument("--out", default=None, help="JSON output path")
     f = sub.add_parser("fusion", help="our fuser against pycolmap.stereo_fusion on one workspace "
                                       "(CIDER_FUSION_KERNEL=0 in the environment: our numpy path)")
     f.add_argument("workspace")
@@ -545,6 +596,8 @@ def main(argv=None) -> None:
         print_inference(res)
     elif args.cmd == "phases":
         res = phases(args)
+    elif args.cmd == "conv":
+        res = conv_layer(args)
     elif args.cmd == "fusion":
         res = fusion(args)
     elif args.cmd == "sfm":

@@ -298,9 +298,10 @@ CIDER_EXPORT int cider_head_conv(const float *x, int64_t D, int64_t H, int64_t W
  * AVX-512 only (cider_conv_fast).  The output channels are one or two 16-lane registers per
  * voxel; 12 voxels of a row accumulate at once, and each input value, broadcast once, serves the
  * three column taps.  The rows run outermost and the planes inside them, so that the few input
- * rows that a row of every plane of the call reads stay in the L2 cache: for one 16-channel layer
- * of 14 planes of 400 x 300 on two cores, 283-295 GFLOP/s against 157-162 plane by plane (oneDNN:
- * 204-209 in the same script). */
+ * rows that a row of every plane of the call reads stay in the L2 cache (plane by plane it was
+ * slower than oneDNN): for one 16-channel layer of 14 planes of 400 x 300 on two cores, 296-303
+ * GFLOP/s into memory written before, 206-219 into fresh memory, oneDNN 192-201 (`benchmarks/
+ * speed.py conv`, docs/BENCHMARKS.md). */
 #define CONV_NB 12
 #define CONV_FLAG_RELU 1
 #define CONV_FLAG_ADD 2

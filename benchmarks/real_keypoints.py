@@ -6,7 +6,7 @@ Two measures, for workspaces made by `cider sfm` (e.g. bench/sfm/kermit, bench/s
   the share of the workspace's SfM points whose depth map value (nearest pixel at the depth resolution) is within
   1 % / 2 % of the point's depth, over all views;
 * ``crops``: what `cider train --real-val` scores: 2 crops per view at the `cider adapt` default crop, N = 3,
-  D = 96, share of keypoints within 1 % (:func:`cider_pipeline.adapt.validate`), pooled over the workspaces.
+  D = 96, share of keypoints within 1 % (:func:`cider_pipeline.train.realdata.validate`), pooled over the workspaces.
 
     python benchmarks/real_keypoints.py depth --workspaces bench/sfm/kermit bench/sfm/sacre_coeur \\
         --checkpoints cider=cider_pipeline/weights/cider.pt syn1=/tmp/exp/syn1_600.pt --out bench/real_kp_depth.json
@@ -81,7 +81,8 @@ def run_depth(args) -> dict:
 def run_crops(args) -> dict:
     import torch
 
-    from cider_pipeline.adapt import AdaptData, confs, validate
+    from cider_pipeline.adapt import confs
+    from cider_pipeline.train.realdata import AdaptData, validate
     from cider_pipeline.model.checkpoint import load_checkpoint
     from cider_pipeline.train.loop import REAL_VAL_NUM_DEPTHS
 

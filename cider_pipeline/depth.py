@@ -22,16 +22,16 @@ import numpy as np
 import torch
 
 from . import workspace as ws
-from .geometry import Camera
+from .device import available_memory, parse_memory, pick_device
+from .geometry import Camera, fit_size, pad_size
 from .io import mvsnet
 from .io.images import read_image, write_image
 from .io.pfm import write_pfm
 from .utils import CiderError, file_fingerprint, settings_hash
 from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
+from .weights import load_network
 
 logger = logging.getLogger("cider")
-
-PACKAGED_CHECKPOINT = Path(__file__).parent / "weights" / "cider.pt"
 
 # min_source_score: sources scoring below this fraction of the view's best are not used
 # (:func:`cider_pipeline.views.select_sources`).  The network runs at the preset's D, as the
@@ -47,45 +47,6 @@ confs = {
 METHODS = ("cider", "planesweep")
 
 
-def pick_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda")
-        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise CiderError("--device cuda: no CUDA device is available (use --device cpu or auto)")
-    if name == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise CiderError("--device mps: no MPS device is available (use --device cpu or auto)")
-    if name not in ("cpu", "cuda", "mps"):
-        raise CiderError(f"unknown device {name!r} (use auto, cpu, cuda or mps)")
-    return torch.device(name)
-
-
-def load_network(checkpoint=None, variant: str | None = None):
-    """The network and a description of its weights.
-
-    ``checkpoint`` None means the packaged checkpoint; where none is packaged, the network
-    of ``variant`` (default 'cider') gets seeded random weights and ``meta['random']`` is True.
-    """
-    from .model import CIDER, PRESETS
-    from .model.checkpoint import CheckpointError, load_checkpoint
-
-    path = Path(checkpoint) if checkpoint is not None else PACKAGED_CHECKPOINT
-    if checkpoint is None and not path.exists():
-        torch.manual_seed(0)
-        model = CIDER(PRESETS[variant or "cider"])
-        return model, {"random": True, "checkpoint": None, "fingerprint": "random-seed0-" + (variant or "cider")}
-    try:
-        model, meta = load_checkpoint(path)
-    except CheckpointError as e:
-        raise CiderError(str(e)) from None
-    meta = dict(meta or {})
-    meta.update({"random": False, "checkpoint": str(path), "fingerprint": file_fingerprint(path)})
-    return model, meta
-
-
 @dataclass
 class NetworkInput:
     images: torch.Tensor      # (1, N, 3, Hp, Wp) in [0, 1]
@@ -96,16 +57,6 @@ class NetworkInput:
     depth_max: torch.Tensor
     ref_camera: Camera        # the reference camera at the resized (unpadded) resolution
     size: tuple[int, int]     # (w, h) of the resized reference before padding
-
-
-def fit_size(width: int, height: int, max_size: int) -> tuple[int, int]:
-    """Size after shrinking so that the longer side is at most ``max_size`` (never enlarged)."""
-    s = min(1.0, max_size / max(width, height))
-    return max(1, int(round(width * s))), max(1, int(round(height * s)))
-
-
-def pad_size(width: int, height: int, multiple: int = 32) -> tuple[int, int]:
-    return int(math.ceil(width / multiple) * multiple), int(math.ceil(height / multiple) * multiple)
 
 
 def prepare_input(views: list[ws.View], ref: int, sources: list[int], max_size: int,
@@ -165,34 +116,6 @@ def depth_camera(ref_camera: Camera, offset: float = 0.0, scale: float = 0.25) -
     cam.K[0, 2] += offset
     cam.K[1, 2] += offset
     return cam
-
-
-def parse_memory(text) -> int | None:
-    """Bytes of a memory size such as ``8G``, ``8GiB``, ``500M``, ``1.5g`` or plain bytes (None: None)."""
-    if text is None:
-        return None
-    if isinstance(text, (int, float)):
-        return int(text)
-    t = str(text).strip().lower().replace("ib", "").replace("b", "")
-    mult = {"k": 2 ** 10, "m": 2 ** 20, "g": 2 ** 30, "t": 2 ** 40}
-    try:
-        if t and t[-1] in mult:
-            return int(float(t[:-1]) * mult[t[-1]])
-        return int(float(t))
-    except ValueError:
-        raise CiderError(f"--max-memory: cannot read {text!r} (e.g. 8G, 500M)") from None
-
-
-def available_memory() -> int:
-    """Bytes the machine has free now (MemAvailable of /proc/meminfo; 8 GiB if unknown)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 8 * 2 ** 30
 
 
 def plan_network_tile(model, inp: NetworkInput, num_depths: int, max_memory: int | None) -> int | None:
@@ -385,12 +308,11 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
 
     weights_source = None
     if method == "cider":
-        from .adapt import adapted_weights_path
         from .model.optimize import for_inference
 
         weights_source = "given" if checkpoint is not None else "packaged"
-        if checkpoint is None and use_adapted and adapted_weights_path(root).exists():
-            checkpoint = adapted_weights_path(root)
+        if checkpoint is None and use_adapted and ws.adapted_weights_path(root).exists():
+            checkpoint = ws.adapted_weights_path(root)
             weights_source = "adapted"
             logger.info("depth: using the weights adapted to this workspace (%s)", checkpoint)
         model, meta = load_network(checkpoint)

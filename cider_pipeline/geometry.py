@@ -14,6 +14,7 @@ unchanged, so they follow the same convention and are read as such.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -289,3 +290,16 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, edge_rel_depth: float |
         n = [np.where(valid & ~ok, -p / dist, c) for c, p in zip(n, P)]
     n = np.stack([np.where(valid, c, 0.0) for c in n], axis=-1).astype(np.float32)
     return n.reshape(h, w, 3) if pixels is None else n
+
+
+# --- image sizes of the network input --------------------------------------------------------
+
+def fit_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """Size after shrinking so that the longer side is at most ``max_size`` (never enlarged)."""
+    s = min(1.0, max_size / max(width, height))
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def pad_size(width: int, height: int, multiple: int = 32) -> tuple[int, int]:
+    """Size after padding each side up to a multiple of ``multiple`` (right and bottom: K unchanged)."""
+    return int(math.ceil(width / multiple) * multiple), int(math.ceil(height / multiple) * multiple)

@@ -45,6 +45,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .utils import CiderError
+from .workspace import remove_leftovers
 
 try:
     import fcntl
@@ -278,8 +279,6 @@ def workspace_lock(out_dir, *, create: bool = True, command: str | None = None):
     fd = _acquire(out, command)
     pid = os.getpid()
     try:
-        from .workspace import remove_leftovers
-
         remove_leftovers(out)  # what a killed run left: nobody else writes here now
         yield lock_path(out)
     finally:

@@ -55,6 +55,8 @@ STEREO = "stereo"
 FUSED = "fused.ply"
 RECORDS = "records"
 SFM = "sfm"
+ADAPT = "adapt"
+ADAPTED_WEIGHTS = "adapt/cider.pt"
 
 
 @dataclass
@@ -185,6 +187,11 @@ def remove_leftovers(root) -> list[Path]:
     if removed:
         logger.info("removed %d leftover temporary file(s) of an interrupted run in %s", len(removed), root)
     return removed
+
+
+def adapted_weights_path(root) -> Path:
+    """``OUT/adapt/cider.pt``: the weights ``cider adapt`` adapted to this workspace."""
+    return Path(root) / ADAPTED_WEIGHTS
 
 
 def record_path(root, stage: str) -> Path:

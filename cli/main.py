@@ -17,7 +17,7 @@ import time
 
 import click
 
-from cider_pipeline.lock import workspace_lock
+from cider_pipeline.stage import running as workspace_lock
 from cider_pipeline.utils import CiderError
 
 

@@ -11,13 +11,14 @@ from click.testing import CliRunner
 from cider_pipeline import adapt
 from cider_pipeline import depth as depth_stage
 from cider_pipeline import workspace as ws
-from cider_pipeline.depth import PACKAGED_CHECKPOINT
 from cider_pipeline.geometry import Camera, look_at
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.model.checkpoint import load_checkpoint, save_checkpoint
 from cider_pipeline.train import textures as tx
+from cider_pipeline.train.realdata import AdaptData, split_views
 from cider_pipeline.train.synthetic import (Renderer, Scene, SceneObject, depth_range_of, quad, select_pairs,
                                             write_scene_mvsnet)
+from cider_pipeline.weights import PACKAGED as PACKAGED_CHECKPOINT
 
 W, H = 128, 96
 
@@ -96,14 +97,14 @@ def wrong_checkpoint(tmp_path_factory):
 
 
 def test_split_views_holds_out_every_kth_view():
-    train, val = adapt.split_views(list(range(10)), 0.2)
+    train, val = split_views(list(range(10)), 0.2)
     assert len(val) == 2 and not set(train) & set(val) and sorted(train + val) == list(range(10))
-    assert adapt.split_views([3], 0.2) == ([3], [3])
+    assert split_views([3], 0.2) == ([3], [3])
 
 
 def test_sample_crops_sources_around_the_reference_crop(scene_ws):
     root, scene = scene_ws
-    data = adapt.AdaptData(root, dict(adapt.confs["fast"], crop=[64, 48]))
+    data = AdaptData(root, dict(adapt.confs["fast"], crop=[64, 48]))
     b = data.sample(0, np.random.default_rng(0))
     assert b["images"].shape == (1, 3, 3, 48, 64)
     # the reference crop's centre at its true depth lands near the centre of each source crop
@@ -125,7 +126,7 @@ def test_adapt_repairs_a_deliberately_wrong_network(scene_ws, wrong_checkpoint):
     before = _within(root, scene)
     # no calibration term: it would tie the confidence to the wrong start's
     r = adapt.main(root, "fast", checkpoint=wrong_checkpoint, **_quick(iterations=40, calibration_weight=0.0))
-    assert not r["kept_original"] and adapt.adapted_weights_path(root).exists()
+    assert not r["kept_original"] and ws.adapted_weights_path(root).exists()
     assert r["val_after"]["photometric"] < r["val_before"]["photometric"]
     s = _depth(root)  # the adapted weights are used by default
     assert s["weights"] == "adapted"
@@ -138,7 +139,7 @@ def test_guard_rail_keeps_the_start_when_adaptation_makes_validation_worse(scene
     r = adapt.main(root, "fast", **_quick(iterations=6, lr=5.0))  # a step size that wrecks the weights
     assert r["kept_original"] and r["output"] is None
     assert r["val_after"] == r["val_before"]
-    assert not adapt.adapted_weights_path(root).exists()
+    assert not ws.adapted_weights_path(root).exists()
     assert _depth(root)["weights"] == "packaged"
     rec = ws.read_record(root, "adapt")
     assert rec["done"] and rec["result"]["kept_original"]
@@ -161,7 +162,7 @@ def _interrupt_in_iteration_5(monkeypatch):
     """Make adapt's crop sampling raise KeyboardInterrupt in iteration 5 (2 validation crops come
     first, then one crop per iteration); returns the original ``AdaptData.sample``."""
     calls = {"n": 0}
-    orig = adapt.AdaptData.sample
+    orig = AdaptData.sample
 
     def flaky(self, i, rng):
         calls["n"] += 1
@@ -169,7 +170,7 @@ def _interrupt_in_iteration_5(monkeypatch):
             raise KeyboardInterrupt
         return orig(self, i, rng)
 
-    monkeypatch.setattr(adapt.AdaptData, "sample", flaky)
+    monkeypatch.setattr(AdaptData, "sample", flaky)
     return orig
 
 
@@ -184,15 +185,15 @@ def test_interrupted_adapt_resumes_to_the_same_weights(scene_ws, tmp_path, monke
     with pytest.raises(KeyboardInterrupt):
         adapt.main(root, "fast", **kw)
     assert (root / "adapt" / "state.pt").exists()
-    monkeypatch.setattr(adapt.AdaptData, "sample", orig)
+    monkeypatch.setattr(AdaptData, "sample", orig)
     res = adapt.main(root, "fast", **kw)
     assert res["iterations"] == ref["iterations"] == 6
     assert not (root / "adapt" / "state.pt").exists()
     if ref["kept_original"]:
         assert res["kept_original"]
     else:
-        a, _ = load_checkpoint(adapt.adapted_weights_path(root))
-        b, _ = load_checkpoint(adapt.adapted_weights_path(other))
+        a, _ = load_checkpoint(ws.adapted_weights_path(root))
+        b, _ = load_checkpoint(ws.adapted_weights_path(other))
         for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
             assert torch.allclose(x, y, atol=1e-6), k
 
@@ -235,10 +236,10 @@ def test_ema_holds_the_moving_average_of_the_steps_and_resumes(scene_ws, monkeyp
         assert torch.equal(st["model"][n], last), n
     assert any(not torch.allclose(st["ema_model"][n], st["model"][n]) for n in names)
     # resumed from the state, the average goes on over steps 5 and 6 and is what is written
-    monkeypatch.setattr(adapt.AdaptData, "sample", orig)
+    monkeypatch.setattr(AdaptData, "sample", orig)
     res = adapt.main(root, "fast", **kw)
     assert res["iterations"] == 6 and not res["kept_original"] and len(steps) == 6
-    written, _ = load_checkpoint(adapt.adapted_weights_path(root))
+    written, _ = load_checkpoint(ws.adapted_weights_path(root))
     for n, a in zip(names, average(steps)):
         assert torch.allclose(written.state_dict()[n], a, atol=1e-6), n
     with pytest.raises(Exception, match="--ema"):
@@ -247,7 +248,7 @@ def test_ema_holds_the_moving_average_of_the_steps_and_resumes(scene_ws, monkeyp
 
 def test_depth_uses_adapted_weights_unless_told_otherwise(scene_ws, wrong_checkpoint):
     root, _ = scene_ws
-    out = adapt.adapted_weights_path(root)
+    out = ws.adapted_weights_path(root)
     out.parent.mkdir(parents=True)
     out.write_bytes(wrong_checkpoint.read_bytes())
     assert _depth(root)["weights"] == "adapted"
@@ -287,13 +288,13 @@ def test_guard_rail_keeps_the_start_when_held_out_keypoints_get_worse(scene_ws, 
     r = adapt.main(root, "fast", **_quick(iterations=2))
     # the photometric loss alone would accept these weights
     assert r["kept_original"] and "keypoint" in r["stopped"] and r["val_after"] == r["val_before"]
-    assert not adapt.adapted_weights_path(root).exists()
+    assert not ws.adapted_weights_path(root).exists()
     # an earlier validation that is better on both counts is what gets written
     scores = iter([{"photometric": 0.2, "keypoint_rel_error": 0.01}, {"photometric": 0.15, "keypoint_rel_error": 0.009},
                    {"photometric": 0.1, "keypoint_rel_error": 0.02}])
     r = adapt.main(root, "fast", overwrite=True, **_quick(iterations=2))
     assert not r["kept_original"] and r["val_after"]["photometric"] == 0.15 and "passed over" in r["stopped"]
-    assert adapt.adapted_weights_path(root).exists()
+    assert ws.adapted_weights_path(root).exists()
 
 
 def test_calibration_term_ties_the_confidence_to_the_starting_network(scene_ws, monkeypatch):

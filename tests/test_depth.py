@@ -6,7 +6,8 @@ from click.testing import CliRunner
 from cli.main import cli
 from cider_pipeline import depth
 from cider_pipeline import workspace as ws
-from cider_pipeline.geometry import Camera
+from cider_pipeline.device import parse_memory
+from cider_pipeline.geometry import Camera, fit_size, pad_size
 from cider_pipeline.io import mvsnet
 from cider_pipeline.io.colmap import read_colmap_array
 from cider_pipeline.io.images import write_image
@@ -16,10 +17,10 @@ from conftest import ring_cameras
 
 
 def test_fit_and_pad_sizes():
-    assert depth.fit_size(640, 480, 1600) == (640, 480)        # never enlarged
-    assert depth.fit_size(3072, 2048, 1600) == (1600, 1067)
-    assert depth.pad_size(1600, 1067) == (1600, 1088)
-    assert depth.pad_size(33, 32) == (64, 32)
+    assert fit_size(640, 480, 1600) == (640, 480)        # never enlarged
+    assert fit_size(3072, 2048, 1600) == (1600, 1067)
+    assert pad_size(1600, 1067) == (1600, 1088)
+    assert pad_size(33, 32) == (64, 32)
 
 
 def make_views(tmp_path, sizes):
@@ -131,7 +132,7 @@ def test_memory_budget_tiles_and_matches_untiled(tmp_path):
     with pytest.raises(depth.CiderError, match="--max-memory") as e:
         depth.main(root, num_depths=11, num_views=3, max_size=512, progress=False, max_memory="2M")
     assert "--max-size" in str(e.value)
-    assert depth.parse_memory("1.5G") == int(1.5 * 2 ** 30) and depth.parse_memory("500MiB") == 500 * 2 ** 20
+    assert parse_memory("1.5G") == int(1.5 * 2 ** 30) and parse_memory("500MiB") == 500 * 2 ** 20
 
 
 def test_depth_restores_the_callers_determinism_setting(tiny_workspace):

@@ -3,16 +3,16 @@ import numpy as np
 import pytest
 import torch
 
-from cider_pipeline import depth
+from cider_pipeline import weights
 from cider_pipeline.train.synthetic import SceneConfig, generate_scene
 
 MAX_MEDIAN_REL_ERROR = 0.025  # shipped weights: 1.45 %; random weights: 28 % (docs/TRAINING.md)
 MIN_WITHIN_2PCT = 0.5       # shipped weights: 61.7 %; random weights: 4.7 %
 
 
-@pytest.mark.skipif(not depth.PACKAGED_CHECKPOINT.exists(), reason="no checkpoint packaged")
+@pytest.mark.skipif(not weights.PACKAGED.exists(), reason="no checkpoint packaged")
 def test_packaged_checkpoint_predicts_depth_on_a_new_synthetic_scene():
-    model, meta = depth.load_network()
+    model, meta = weights.load_network()
     assert not meta["random"]
     from cider_pipeline.model.optimize import for_inference
 

@@ -30,7 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..device import pick_device
 from ..utils import CiderError, atomic_path
+from .realdata import DEFAULTS as REAL_DATA_DEFAULTS, AdaptData, batchnorm_modules, self_supervised_loss, validate
 
 logger = logging.getLogger("cider")
 
@@ -141,7 +143,6 @@ def _self_supervised_loss(model, real: list, seed: int, it: int, num_depths: int
     adapt``): a real batch in training mode moved them away from the synthetic data's and cost the
     held-out temple 9 points (docs/TRAINING.md, run mix1).
     """
-    from ..adapt import batchnorm_modules, self_supervised_loss
 
     rng = np.random.default_rng([seed, it, 1])
     data = real[int(rng.integers(len(real)))]
@@ -187,7 +188,6 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     """
     from tqdm import tqdm
 
-    from ..depth import pick_device
     from ..model import CIDER, PRESETS, cider_loss
     from ..model.checkpoint import load_checkpoint, save_checkpoint
     from .dataset import MVSDataset
@@ -229,9 +229,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
 
     real = []
     if self_supervised:
-        from ..adapt import AdaptData, confs as adapt_confs
 
-        ac = dict(adapt_confs["default"], crop=list(c["crop"]), num_views=c["num_views"],
+        ac = dict(REAL_DATA_DEFAULTS, crop=list(c["crop"]), num_views=c["num_views"],
                   sparse=c["self_sparse_weight"])
         for p in self_supervised:
             d = AdaptData(Path(p), ac)
@@ -241,10 +240,9 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
 
     real_samples = []
     if real_val:
-        from ..adapt import AdaptData, confs as adapt_confs
 
         c["real_val"] = [str(p) for p in real_val]
-        rc = dict(adapt_confs["default"], num_views=c["num_views"], num_depths=REAL_VAL_NUM_DEPTHS)
+        rc = dict(REAL_DATA_DEFAULTS, num_views=c["num_views"], num_depths=REAL_VAL_NUM_DEPTHS)
         for p in real_val:
             d = AdaptData(Path(p), rc)
             if len(d.usable) == 0:
@@ -257,7 +255,6 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         v = evaluate(judged, val_loader, c["num_depths"], dev) if val_loader is not None else {}
         if not real_samples:
             return {"val": v}, v.get("within_1", float("-inf"))
-        from ..adapt import validate
 
         rv = {p: validate(judged, smp, rc, dev) for p, rc, smp in real_samples}
         n = sum(r["keypoints"] for r in rv.values())

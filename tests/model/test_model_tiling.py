@@ -12,7 +12,7 @@ def _model(preset):
     statistics are shrunk so that the outputs vary over the image (plain random weights give
     a constant depth, which would make the comparison vacuous)."""
     if preset == "cider":
-        from cider_pipeline.depth import load_network
+        from cider_pipeline.weights import load_network
         model, _ = load_network(None)
     else:
         torch.manual_seed(0)

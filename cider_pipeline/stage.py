@@ -1,0 +1,149 @@
+"""The ritual every stage performs around its work, written once.
+
+Each stage (sfm, depth, fuse, adapt, ...) does the same things around what it computes:
+
+1. pick its named preset and apply the caller's overrides (:func:`resolve_preset`);
+2. hold the workspace lock and remove what a killed run left (:func:`running`);
+3. fingerprint its inputs and settings, and ask its record ``OUT/records/STAGE.json`` whether
+   the result on disk was made from exactly those (:meth:`Stage.up_to_date`, or per item, e.g.
+   per view, :meth:`Stage.item_up_to_date`);
+4. do the work, writing every file atomically (:mod:`cider_pipeline.utils`);
+5. write the record (:meth:`Stage.write_record`), so that a rerun skips what is done and a
+   changed setting or input redoes exactly what it affects.
+
+A stage module uses these and stays the story of its own work.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Mapping
+
+from . import __version__
+from . import workspace as ws
+from .lock import workspace_lock
+from .utils import CiderError, settings_hash
+
+logger = logging.getLogger("cider")
+
+
+def resolve_preset(stage: str, confs: Mapping[str, dict], conf: str, overrides: Mapping | None = None) -> dict:
+    """A copy of the preset ``confs[conf]`` with every override that is not None applied.
+
+    Raises CiderError (one line, naming the stage and the presets) for an unknown preset, and
+    for an override of a setting the preset does not have (a caller's typo, not a user's).
+    """
+    if conf not in confs:
+        raise CiderError(f"unknown {stage} preset {conf!r} (choose from {', '.join(confs)})")
+    settings = dict(confs[conf])
+    for key, value in (overrides or {}).items():
+        if key not in settings:
+            raise CiderError(f"{stage}: unknown setting {key!r}")
+        if value is not None:
+            settings[key] = value
+    return settings
+
+
+@contextlib.contextmanager
+def running(root, *, create: bool = True, command: str | None = None):
+    """Hold the workspace lock of ``root`` for the block, leftovers of a killed run removed
+    (:func:`cider_pipeline.lock.workspace_lock`).
+
+    Re-entrant within one process: inside a ``running`` block of the same workspace (a
+    pipeline that runs several stages), a stage's own ``running`` enters at once.  ``create``:
+    make the folder if missing; with False a missing folder is not locked, and the stage
+    reports it in its own words.
+    """
+    try:
+        key = (os.getpid(), str(Path(root).resolve()))
+    except OSError:
+        key = None
+    if key is not None and key in _HELD:
+        yield _HELD[key]
+        return
+    with workspace_lock(root, create=create, command=command) as lock:
+        if lock is None:  # nothing to lock (create=False and no folder)
+            yield None
+            return
+        _HELD[key] = lock
+        try:
+            yield lock
+        finally:
+            _HELD.pop(key, None)
+
+
+#: the workspaces whose lock this process holds through :func:`running`: (pid, folder) -> lock file
+_HELD: dict[tuple[int, str], Path] = {}
+
+
+@dataclass
+class Stage:
+    """A stage's run on one workspace: its settings, its record, and the "up to date?" checks.
+
+    ``settings`` and ``inputs`` (fingerprints of the input files) are what the result depends
+    on; ``overwrite`` makes every check answer "not up to date".
+    """
+
+    root: Path
+    name: str
+    settings: dict = field(default_factory=dict)
+    inputs: dict = field(default_factory=dict)
+    overwrite: bool = False
+    _record: dict | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self):
+        self.root = Path(self.root)
+
+    @property
+    def key(self) -> str:
+        """A fingerprint of the settings and the inputs."""
+        return settings_hash({"settings": self.settings, "inputs": self.inputs})
+
+    @property
+    def record(self) -> dict:
+        """The record the last run wrote (``{}`` when there is none or it is unreadable)."""
+        if self._record is None:
+            self._record = ws.read_record(self.root, self.name) or {}
+        return self._record
+
+    def up_to_date(self, *, outputs: Iterable[Path] = (), check: Callable[[dict], bool] | None = None,
+                   **expect) -> dict | None:
+        """The last record, when the result it describes can be kept; else None.
+
+        Kept when not ``overwrite``, every field of ``expect`` equals the record's (by default
+        ``settings`` and ``inputs``), every path of ``outputs`` exists and ``check(record)``
+        (if given) holds.
+        """
+        if self.overwrite or not self.record:
+            return None
+        expect = expect or {"settings": self.settings, "inputs": self.inputs}
+        if any(self.record.get(k) != v for k, v in expect.items()):
+            return None
+        if not all(Path(p).exists() for p in outputs):
+            return None
+        if check is not None and not check(self.record):
+            return None
+        logger.info("%s: %s is up to date (--overwrite to redo it)", self.name, self.root)
+        return self.record
+
+    def write_record(self, **content) -> None:
+        """Write ``OUT/records/NAME.json``: the stage, cider's version and ``content``."""
+        record = {"stage": self.name, "version": __version__, **content}
+        ws.write_record(self.root, self.name, record)
+        self._record = record
+
+    # --- stages whose result is one item at a time (depth: a view) ---------------------------
+
+    def items(self, field_name: str = "items") -> dict[str, str]:
+        """``{item: key}`` of the items the last record calls done."""
+        done = self.record.get(field_name)
+        return dict(done) if isinstance(done, dict) else {}
+
+    def item_up_to_date(self, done: Mapping[str, str], item, key: str, outputs: Iterable[Path] = ()) -> bool:
+        """Whether ``item`` is done with ``key`` (in ``done``, see :meth:`items`) and its
+        ``outputs`` exist; always False with ``overwrite``."""
+        return (not self.overwrite and done.get(str(item)) == key
+                and all(Path(p).exists() for p in outputs))

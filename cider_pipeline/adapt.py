@@ -50,14 +50,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from . import workspace as ws
 from .device import pick_device
 from .io import mvsnet
+from .model.checkpoint import save_checkpoint
 from .model.ema import update_ema
-from .utils import CiderError, file_fingerprint, settings_hash
+from .model.optimize import for_inference
+from .stage import Stage, resolve_preset, running
 from .train.realdata import (DEFAULTS, AdaptData, forward_crop, freeze_batchnorm, loss_weights,
                              self_supervised_loss, split_views, validate)
+from .utils import CiderError, atomic_path, file_fingerprint, settings_hash
 from .weights import load_network
 
 logger = logging.getLogger("cider")
@@ -93,23 +97,20 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     Writes ``OUT/adapt/cider.pt`` only when the adapted weights score better than the
     starting ones on the validation views.
     """
-    from tqdm import tqdm
-
-    from .model.checkpoint import save_checkpoint
-    from .utils import atomic_path
-
-    if conf not in confs:
-        raise CiderError(f"unknown adapt preset {conf!r} (choose from {', '.join(confs)})")
-    c = dict(confs[conf])
-    for k, v in (("iterations", iterations), ("max_minutes", max_minutes), ("lr", lr),
-                 ("num_depths", num_depths), ("crop", crop), ("sparse", sparse_weight),
-                 ("smoothness", smoothness_weight), ("calibration", calibration_weight), ("ema", ema)):
-        if v is not None:
-            c[k] = v
+    c = resolve_preset("adapt", confs, conf, {
+        "iterations": iterations, "max_minutes": max_minutes, "lr": lr, "num_depths": num_depths, "crop": crop,
+        "sparse": sparse_weight, "smoothness": smoothness_weight, "calibration": calibration_weight, "ema": ema})
     c["crop"] = list(c["crop"])
     if c["iterations"] < 0 or c["num_depths"] < 2 or c["lr"] <= 0 or not 0 <= c["ema"] < 1:
         raise CiderError("adapt: --iterations must be >= 0, --num-depths >= 2, --lr > 0 and --ema in [0, 1)")
     root = Path(workspace_dir)
+    with running(root, create=False):
+        return fine_tune(root, c, checkpoint=checkpoint, seed=seed, device=device, overwrite=overwrite,
+                         progress=progress)
+
+
+def fine_tune(root: Path, c: dict, *, checkpoint, seed: int, device: str, overwrite: bool, progress: bool) -> dict:
+    """The adaptation itself (settings ``c`` resolved, the workspace lock held): see :func:`main`."""
     data = AdaptData(root, c)
     if len(data.usable) < 2:
         raise CiderError(f"{root}: adapt needs at least 2 views with overlapping source views "
@@ -125,16 +126,15 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     adir = root / ws.ADAPT
     out_path = ws.adapted_weights_path(root)
     state_path = adir / "state.pt"
-    record = ws.read_record(root, "adapt") or {}
-    if not overwrite and record.get("key") == key and record.get("done") \
-            and (record.get("result", {}).get("kept_original") or out_path.exists()):
+    stage = Stage(root, "adapt", settings, overwrite=overwrite)
+    record = stage.up_to_date(key=key, done=True,
+                              check=lambda r: r.get("result", {}).get("kept_original") or out_path.exists())
+    if record:
         return {**record["result"], "skipped": True}
 
     model = model.to(dev)
     teacher = None
     if c["calibration"]:
-        from .model.optimize import for_inference
-
         teacher = for_inference(copy.deepcopy(model).eval())
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])
     # ema > 0: validate (and write) an exponential moving average of the weights, not the
@@ -261,7 +261,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
                          "workspace": str(root)})
     elif out_path.exists():  # earlier adapted weights of other settings: keep them aside, unused
         out_path.replace(out_path.with_name("cider.previous.pt"))
-    ws.write_record(root, "adapt", {"key": key, "settings": settings, "done": True, "result": result})
+    stage.write_record(key=key, settings=settings, done=True, result=result)
     if state_path.exists():
         state_path.unlink()
     return result

@@ -11,8 +11,10 @@ record says they were made with the same settings and inputs; reruns skip it.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,23 +23,30 @@ import cv2
 import numpy as np
 import torch
 
+from tqdm import tqdm
+
+from . import planesweep
 from . import workspace as ws
 from .device import available_memory, parse_memory, pick_device
-from .geometry import Camera, fit_size, pad_size
+from .geometry import Camera, camera_from_mvsnet, fit_size, normals_from_depth, pad_size
 from .io import mvsnet
+from .io.colmap import write_colmap_array
 from .io.images import read_image, write_image
-from .io.pfm import write_pfm
-from .utils import CiderError, file_fingerprint, settings_hash
+from .io.pfm import read_pfm, write_pfm
+from .model import FEATURE_OFFSET
+from .model.optimize import for_inference
+from .preview import confidence_preview, depth_preview
+from .stage import Stage, resolve_preset, running
+from .utils import CiderError, atomic_write_text, file_fingerprint, settings_hash, steady_malloc
 from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 from .weights import load_network
 
 logger = logging.getLogger("cider")
 
 # min_source_score: sources scoring below this fraction of the view's best are not used
-# (:func:`cider_pipeline.views.select_sources`).  The network runs at the preset's D, as the
-# plane sweep does (the paper's 192 by default); until session 6 the default preset ran it at
-# 96, from a test of an earlier checkpoint; the packaged weights score better at 192
-# (docs/BENCHMARKS.md, "Session 6"), in twice the time.
+# (:func:`cider_pipeline.views.select_sources`).  The network and the plane sweep run at the
+# preset's D: the paper's 192 by default (the packaged weights score better at 192 than at 96,
+# in twice the time: docs/BENCHMARKS.md).
 confs = {
     "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE},
     "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE},
@@ -145,7 +154,6 @@ def steady_malloc_for(config, h: int, w: int, num_depths: int, num_views: int) -
     """:func:`~cider_pipeline.utils.steady_malloc` for a forward on an (h, w) feature map that is
     estimated above :data:`STEADY_MALLOC_BYTES`; returns whether the threshold is fixed now."""
     from .model.tiling import estimate_bytes
-    from .utils import steady_malloc
 
     if estimate_bytes(config, h, w, num_depths, num_views) < STEADY_MALLOC_BYTES:
         return False
@@ -167,9 +175,6 @@ def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device,
 
 def read_depth_camera(root: Path, view: ws.View) -> Camera:
     """The camera of a view's depth map, from ``depth/NNNNNNNN_cam.txt`` and the map's size."""
-    from .geometry import camera_from_mvsnet
-    from .io.pfm import read_pfm
-
     p = ws.depth_paths(root, view.index)
     h, w = read_pfm(p["depth"]).shape[:2]
     E, K, rng = mvsnet.read_cam(p["cam"])
@@ -195,10 +200,6 @@ def write_view_outputs(root: Path, view: ws.View, depth: np.ndarray, conf: np.nd
                        cam: Camera, depth_range: tuple[float, float], image: np.ndarray | None = None) -> None:
     """Write a view's depth, confidence, camera, colours, previews and COLMAP-format maps
     (atomically; ``image``: the decoded photo, if at hand)."""
-    from .geometry import normals_from_depth
-    from .io.colmap import write_colmap_array
-    from .preview import confidence_preview, depth_preview
-
     p = ws.depth_paths(root, view.index)
     write_color_map(root, view, cam, image)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
@@ -216,8 +217,6 @@ def write_view_outputs(root: Path, view: ws.View, depth: np.ndarray, conf: np.nd
 
 def write_colmap_configs(root: Path, views: list[ws.View], num_sources: int) -> None:
     """stereo/fusion.cfg and stereo/patch-match.cfg, so COLMAP's own tools read our maps."""
-    from .utils import atomic_write_text
-
     by_index = {v.index: v for v in views}
     have = [v for v in views if ws.depth_paths(root, v.index)["depth"].exists()]
     atomic_write_text(root / ws.STEREO / "fusion.cfg", "".join(f"{v.name}\n" for v in have))
@@ -246,8 +245,6 @@ def _deterministic(fn):
     Process-wide, the setting made later training in the same process (tests, benchmarks,
     `cider adapt` after `cider depth`) about 1.7 x slower on the CPU.
     """
-    import functools
-
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         prev = torch.are_deterministic_algorithms_enabled()
@@ -260,6 +257,104 @@ def _deterministic(fn):
             torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
             torch.backends.cudnn.benchmark = prev_bench
     return wrapper
+
+
+def resolve_settings(conf: str, method: str, overrides: dict) -> dict:
+    """The preset ``conf`` with the non-None ``overrides``, checked (CiderError on bad values)."""
+    if method not in METHODS:
+        raise CiderError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    c = resolve_preset("depth", confs, conf, overrides)
+    try:
+        c["min_source_score"] = check_min_relative_score(c["min_source_score"])
+    except ValueError as e:
+        raise CiderError(str(e)) from None
+    if c["num_views"] < 2:
+        raise CiderError("--num-views must be at least 2 (the reference and one source)")
+    if c["num_depths"] < 2:
+        raise CiderError("--num-depths must be at least 2")
+    if c["max_size"] < 32:
+        raise CiderError("--max-size must be at least 32")
+    return c
+
+
+@dataclass
+class Estimator:
+    """What computes a view's depth: the network (with its weights) or the plane sweep."""
+
+    method: str
+    model: object          # the network for inference, or None (plane sweep)
+    weights: str           # fingerprint of the weights ("planesweep" for the plane sweep)
+    weights_source: str | None  # "given", "packaged", "adapted" (None: plane sweep)
+    random: bool           # the network runs with random weights
+    offset: float          # where the depth map's pixel k lies (see :func:`depth_camera`)
+
+
+def load_estimator(root: Path, method: str, checkpoint, use_adapted: bool, dev: torch.device) -> Estimator:
+    """The network with the weights to use (given, adapted to this workspace, or packaged),
+    or the plane sweep."""
+    if method != "cider":
+        return Estimator(method, None, "planesweep", None, False, planesweep.DEPTH_MAP_OFFSET)
+    source = "given" if checkpoint is not None else "packaged"
+    if checkpoint is None and use_adapted and ws.adapted_weights_path(root).exists():
+        checkpoint = ws.adapted_weights_path(root)
+        source = "adapted"
+        logger.info("depth: using the weights adapted to this workspace (%s)", checkpoint)
+    model, meta = load_network(checkpoint)
+    model = for_inference(model.eval()).to(dev)
+    if meta["random"]:
+        logger.warning("NO TRAINED WEIGHTS ARE PACKAGED: the network runs with RANDOM weights; "
+                       "its depth maps are meaningless (pass --checkpoint PATH).")
+    return Estimator(method, model, meta["fingerprint"], source, bool(meta["random"]), FEATURE_OFFSET)
+
+
+def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tuple[list, list[int], list[int]]:
+    """(to compute: (view, sources, key), up to date: indices, without sources: indices)."""
+    by_index = {v.index: v for v in views}
+    done = stage.items("views")
+    todo, skipped, no_sources = [], [], []
+    for v in views:
+        if views_subset is not None and v.index not in views_subset:
+            continue
+        srcs = select_sources(v.sources, c["num_views"] - 1, c["min_source_score"])
+        if not srcs:
+            no_sources.append(v.index)
+            continue
+        key = view_key(stage.settings, by_index, v.index, srcs, stage.root)
+        p = ws.depth_paths(stage.root, v.index)
+        if stage.item_up_to_date(done, v.index, key, (p["depth"], p["conf"], p["cam"])):
+            skipped.append(v.index)
+        else:
+            todo.append((v, srcs, key))
+    for i in no_sources:
+        logger.warning("view %d (%s) has no source views in pair.txt; skipped", i, by_index[i].name)
+    return todo, skipped, no_sources
+
+
+def estimate_view(est: Estimator, inp: NetworkInput, num_depths: int, dev: torch.device, budget: int | None,
+                  index: int, max_size: int) -> tuple[np.ndarray, np.ndarray, Camera, bool]:
+    """Depth and confidence of one view cropped to its image, their camera, and whether the
+    network ran in tiles (the memory budget)."""
+    tile = None
+    if est.method == "cider" and dev.type == "cpu":
+        _, N, _, Hp, Wp = inp.images.shape
+        if steady_malloc_for(est.model.config, Hp // 4, Wp // 4, num_depths, N):
+            logger.debug("view %d: glibc's mmap threshold fixed (a large forward)", index)
+    if est.method == "cider" and (dev.type == "cpu" or budget is not None):
+        tile = plan_network_tile(est.model, inp, num_depths, budget)
+        if tile is not None:
+            logger.info("view %d: tiles of %d feature pixels (memory budget)", index, tile)
+    try:
+        if est.method == "cider":
+            depth, confmap = run_network(est.model, inp, num_depths, dev, tile)
+        else:
+            depth, confmap = planesweep.plane_sweep(inp, num_depths, dev)
+    except (RuntimeError, MemoryError) as e:
+        if "memory" in str(e).lower() or isinstance(e, MemoryError):
+            raise CiderError(f"out of memory on view {index} at max size {max_size}: "
+                             "lower --max-size (or --num-depths), or cap it with --max-memory") from None
+        raise
+    cam = depth_camera(inp.ref_camera, est.offset)
+    return depth[: cam.height, : cam.width], confmap[: cam.height, : cam.width], cam, tile is not None
 
 
 @_deterministic
@@ -278,124 +373,47 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     need more runs in overlapping spatial tiles (:mod:`.model.tiling`; the same result up to
     float rounding).  It does not enter the view's settings fingerprint.
     """
-    from tqdm import tqdm
-
-    if conf not in confs:
-        raise CiderError(f"unknown depth preset {conf!r} (choose from {', '.join(confs)})")
-    if method not in METHODS:
-        raise CiderError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
-    c = dict(confs[conf])
-    for k, v in (("max_size", max_size), ("num_depths", num_depths), ("num_views", num_views),
-                 ("min_source_score", min_source_score)):
-        if v is not None:
-            c[k] = v
-    try:
-        c["min_source_score"] = check_min_relative_score(c["min_source_score"])
-    except ValueError as e:
-        raise CiderError(str(e)) from None
-    if c["num_views"] < 2:
-        raise CiderError("--num-views must be at least 2 (the reference and one source)")
-    if c["num_depths"] < 2:
-        raise CiderError("--num-depths must be at least 2")
-    if c["max_size"] < 32:
-        raise CiderError("--max-size must be at least 32")
+    c = resolve_settings(conf, method, {"max_size": max_size, "num_depths": num_depths, "num_views": num_views,
+                                        "min_source_score": min_source_score})
     root = Path(workspace_dir)
-    views = ws.load_views(root, c["num_depths"])
-    by_index = {v.index: v for v in views}
-    dev = pick_device(device)
-    budget = parse_memory(max_memory)
-    t0 = time.time()
+    with running(root, create=False):
+        views = ws.load_views(root, c["num_depths"])
+        by_index = {v.index: v for v in views}
+        dev = pick_device(device)
+        budget = parse_memory(max_memory)
+        t0 = time.time()
+        est = load_estimator(root, method, checkpoint, use_adapted, dev)
+        stage = Stage(root, "depth", {"method": method, "weights": est.weights, **c}, overwrite=overwrite)
+        todo, skipped, no_sources = plan_views(stage, views, c, views_subset)
+        if not todo and not skipped:
+            raise CiderError(f"{root}: no view has source views to compute depth from")
 
-    weights_source = None
-    if method == "cider":
-        from .model.optimize import for_inference
-
-        weights_source = "given" if checkpoint is not None else "packaged"
-        if checkpoint is None and use_adapted and ws.adapted_weights_path(root).exists():
-            checkpoint = ws.adapted_weights_path(root)
-            weights_source = "adapted"
-            logger.info("depth: using the weights adapted to this workspace (%s)", checkpoint)
-        model, meta = load_network(checkpoint)
-        model = for_inference(model.eval()).to(dev)
-        if meta["random"]:
-            logger.warning("NO TRAINED WEIGHTS ARE PACKAGED: the network runs with RANDOM weights; "
-                           "its depth maps are meaningless (pass --checkpoint PATH).")
-        weights = meta["fingerprint"]
-        from .model import FEATURE_OFFSET as offset
-    else:
-        from .planesweep import DEPTH_MAP_OFFSET as offset
-        model, meta, weights = None, {"random": False}, "planesweep"
-
-    settings = {"method": method, "weights": weights, **c}
-    record = ws.read_record(root, "depth") or {}
-    done_keys = record.get("views", {}) if isinstance(record.get("views"), dict) else {}
-    todo, skipped, no_sources = [], [], []
-    for v in views:
-        if views_subset is not None and v.index not in views_subset:
-            continue
-        srcs = select_sources(v.sources, c["num_views"] - 1, c["min_source_score"])
-        if not srcs:
-            no_sources.append(v.index)
-            continue
-        key = view_key(settings, by_index, v.index, srcs, root)
-        p = ws.depth_paths(root, v.index)
-        if not overwrite and done_keys.get(str(v.index)) == key and p["depth"].exists() \
-                and p["conf"].exists() and p["cam"].exists():
-            skipped.append(v.index)
-            continue
-        todo.append((v, srcs, key))
-    for i in no_sources:
-        logger.warning("view %d (%s) has no source views in pair.txt; skipped", i, by_index[i].name)
-    if not todo and not skipped:
-        raise CiderError(f"{root}: no view has source views to compute depth from")
-
-    done = dict(done_keys)
-    cache: dict = {}
-    tiled = []
-    bar = tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress)
-    for v, srcs, key in bar:
-        inp = prepare_input(views, v.index, srcs, c["max_size"], cache)
-        tile = None
-        if method == "cider" and dev.type == "cpu":
-            _, N, _, Hp, Wp = inp.images.shape
-            if steady_malloc_for(model.config, Hp // 4, Wp // 4, c["num_depths"], N):
-                logger.debug("view %d: glibc's mmap threshold fixed (a large forward)", v.index)
-        if method == "cider" and (dev.type == "cpu" or budget is not None):
-            tile = plan_network_tile(model, inp, c["num_depths"], budget)
-            if tile is not None:
+        done = stage.items("views")
+        cache: dict = {}
+        tiled = []
+        for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
+            inp = prepare_input(views, v.index, srcs, c["max_size"], cache)
+            depth, confmap, cam, was_tiled = estimate_view(est, inp, c["num_depths"], dev, budget, v.index,
+                                                           c["max_size"])
+            if was_tiled:
                 tiled.append(v.index)
-                logger.info("view %d: tiles of %d feature pixels (memory budget)", v.index, tile)
-        try:
-            if method == "cider":
-                depth, confmap = run_network(model, inp, c["num_depths"], dev, tile)
-            else:
-                from .planesweep import plane_sweep
-                depth, confmap = plane_sweep(inp, c["num_depths"], dev)
-        except (RuntimeError, MemoryError) as e:
-            if "memory" in str(e).lower() or isinstance(e, MemoryError):
-                raise CiderError(f"out of memory on view {v.index} at max size {c['max_size']}: "
-                                 "lower --max-size (or --num-depths), or cap it with --max-memory") from None
-            raise
-        cam = depth_camera(inp.ref_camera, offset)
-        depth = depth[: cam.height, : cam.width]
-        confmap = confmap[: cam.height, : cam.width]
-        if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
-            ws.write_record(root, "depth", {"settings": settings, "views": done})
-        write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
-        done[str(v.index)] = key
-        ws.write_record(root, "depth", {"settings": settings, "views": done})
-        for i in list(cache):  # keep the cache small: images of nearby views are reused
-            if i not in [v.index] + srcs:
-                del cache[i]
-    ws.write_record(root, "depth", {"settings": settings, "views": done})
-    for i in skipped:  # up to date, but made before colour maps existed: add them
-        if not ws.depth_paths(root, i)["color"].exists():
-            write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
-    write_colmap_configs(root, views, c["num_views"] - 1)
+            if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
+                stage.write_record(settings=stage.settings, views=done)
+            write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
+            done[str(v.index)] = key
+            stage.write_record(settings=stage.settings, views=done)
+            for i in list(cache):  # keep the cache small: images of nearby views are reused
+                if i not in [v.index] + srcs:
+                    del cache[i]
+        stage.write_record(settings=stage.settings, views=done)
+        for i in skipped:  # up to date, but without a colour map (made by an older cider): add it
+            if not ws.depth_paths(root, i)["color"].exists():
+                write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
+        write_colmap_configs(root, views, c["num_views"] - 1)
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),
-        "no_sources": no_sources, "random_weights": bool(meta.get("random")),
-        "method": method, "device": str(dev), "seconds": time.time() - t0, "weights": weights_source,
+        "no_sources": no_sources, "random_weights": est.random,
+        "method": method, "device": str(dev), "seconds": time.time() - t0, "weights": est.weights_source,
         "tiled": tiled, **c,
     }
 
@@ -408,8 +426,6 @@ def deterministic_torch() -> None:
     On CUDA, cuBLAS needs ``CUBLAS_WORKSPACE_CONFIG`` before it starts; it is set here
     unless the user set it.
     """
-    import os
-
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.backends.cudnn.benchmark = False

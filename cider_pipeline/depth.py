@@ -46,7 +46,7 @@ logger = logging.getLogger("cider")
 # min_source_score: sources scoring below this fraction of the view's best are not used
 # (:func:`cider_pipeline.views.select_sources`).  The network and the plane sweep run at the
 # preset's D: the paper's 192 by default (the packaged weights score better at 192 than at 96,
-# in twice the time: docs/BENCHMARKS.md).
+# in twice the time: docs/BENCHMARKS.md, "Depth quality on the shared sets").
 confs = {
     "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE},
     "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE},

@@ -6,8 +6,10 @@ import ctypes
 import hashlib
 import json
 import os
+import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 
@@ -127,16 +129,12 @@ def import_pycolmap():
     earlier, is silently replaced).  The Python-level handlers of SIGTERM and SIGINT are set
     again after the first import (from the main thread; elsewhere signals cannot be set).
     """
-    import signal
-    import sys
-    import threading
-
     if "pycolmap" in sys.modules:
         return sys.modules["pycolmap"]
     saved = {}
     if threading.current_thread() is threading.main_thread():
         saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    import pycolmap
+    import pycolmap  # here, not at the top: the handlers are saved before and set again after
 
     for sig, handler in saved.items():
         if handler is not None:
@@ -154,7 +152,7 @@ def steady_malloc(threshold: int = 8 << 20) -> bool:
     later blocks up to that size come from the heap. Their freed holes stay resident, and the
     peak RSS of a large forward then varies from run to run (CIDER at 1600x1200, D = 192:
     2.4-3.4 GiB). With the threshold fixed, every block from ``threshold`` up is mapped on its
-    own and returned when freed (docs/BENCHMARKS.md). Returns whether it is in effect; False
+    own and returned when freed (docs/BENCHMARKS.md, "The peak from run to run"). Returns whether it is in effect; False
     where the C library is not glibc.
     """
     global _STEADY_MALLOC

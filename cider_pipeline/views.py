@@ -29,7 +29,7 @@ NUM_SOURCES = 10
 #: A source whose score is below this fraction of the view's best source's score is not used
 #: for the view's depth map: such scores come from a handful of points far out in the Gaussian's
 #: tails (a pair that shares almost nothing at a useful angle), and averaging its correlation
-#: into the cost volume only dilutes that of the good sources (docs/BENCHMARKS.md, "Session 6").
+#: into the cost volume only dilutes that of the good sources (docs/BENCHMARKS.md, "Source selection").
 MIN_RELATIVE_SCORE = 0.05
 
 DEPTH_PERCENTILES = (1.0, 99.0)

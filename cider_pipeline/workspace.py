@@ -42,7 +42,7 @@ from pathlib import Path
 
 from .geometry import Camera, camera_from_mvsnet
 from .io import mvsnet
-from .io.images import is_image_name
+from .io.images import is_image_name, plain_image_size, read_image
 from .utils import CiderError, read_json, write_json
 
 IMAGES = "images"
@@ -95,8 +95,6 @@ def image_size(path: Path) -> tuple[int, int]:
 
 @functools.lru_cache(maxsize=4096)
 def _image_size(path: str, _size: int, _mtime_ns: int) -> tuple[int, int]:
-    from .io.images import plain_image_size, read_image
-
     size = plain_image_size(path)
     if size is not None:
         return size

@@ -3,8 +3,10 @@
 Each command maps its flags onto the stage's named preset and calls the stage's ``main()``;
 user errors (:class:`cider_pipeline.utils.CiderError`) become a one-line message and exit
 code 1, an interrupt (Ctrl-C or SIGTERM) exits with 130 and a hint that rerunning resumes.
-The commands that write a workspace (sfm, depth, fuse, reconstruct) hold its lock
-``OUT/.cider.lock`` (:mod:`cider_pipeline.lock`): one cider run per workspace.
+The commands that write a workspace hold its lock ``OUT/.cider.lock`` through the stage
+runner (:func:`cider_pipeline.stage.running`): one cider run per workspace.  Each command imports
+its stage inside the command, so that ``cider --help`` and a mistyped flag answer at once
+instead of after importing torch, pycolmap and open3d.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import time
 
 import click
 
-from cider_pipeline.stage import running as workspace_lock
+from cider_pipeline.stage import running
 from cider_pipeline.utils import CiderError
 
 
@@ -293,7 +295,7 @@ def sfm(ctx, photos, out, overwrite, **o):
     are skipped with a warning; rotated (EXIF), 16-bit, grayscale, palette and CMYK photos are
     read upright as 8-bit RGB.
     """
-    with workspace_lock(out):
+    with running(out):
         _report_sfm(_run_sfm(photos, out, o, overwrite, ctx.obj["verbose"]))
 
 
@@ -308,7 +310,7 @@ def depth(out, overwrite, **o):
     OUT is a workspace written by `cider sfm`, or an MVSNet-format folder (images/, cams/,
     pair.txt). Views already done with the same settings are skipped.
     """
-    with workspace_lock(out, create=False):
+    with running(out, create=False):
         _report_depth(_run_depth(out, o, overwrite))
 
 
@@ -326,7 +328,7 @@ def fuse(out, output, overwrite, **o):
     consistent (relative depth difference and reprojection error below the limits) in at
     least --min-views views, the reference view itself counted.
     """
-    with workspace_lock(out, create=False):
+    with running(out, create=False):
         _report_fuse(_run_fuse(out, o, overwrite, output))
 
 
@@ -367,7 +369,7 @@ def adapt(out, preset, checkpoint, device, overwrite, **kw):
     views is held out; the adapted weights are written to OUT/adapt/cider.pt only when they
     beat the starting weights there, and `cider depth` then uses them (--no-adapted to not).
     """
-    with workspace_lock(out, create=False):
+    with running(out, create=False):
         _report_adapt(_run_adapt(out, {"checkpoint": checkpoint, "device": device}, overwrite, preset, **kw))
 
 
@@ -389,7 +391,7 @@ def reconstruct(ctx, photos, out, overwrite, **o):
 
     Stages already done are skipped, so an interrupted run resumes where it stopped.
     """
-    with workspace_lock(out):
+    with running(out):
         _reconstruct(ctx, photos, out, overwrite, o)
 
 

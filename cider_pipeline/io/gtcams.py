@@ -37,6 +37,7 @@ import numpy as np
 
 from ..geometry import Camera, decompose_projection
 from ..utils import CiderError
+from .colmap import read_model
 from .images import is_image_name
 
 _COLMAP_FILES = ("cameras", "images", "points3D")
@@ -207,8 +208,6 @@ def read_dtu_masks(mask_dir, threshold: int = 128) -> dict[int, np.ndarray]:
 
 def read_colmap_cameras(model_dir) -> dict[str, Camera]:
     """Registered cameras of a COLMAP sparse model folder (PINHOLE/SIMPLE_PINHOLE only)."""
-    from .colmap import read_model
-
     model = read_model(model_dir)
     if not model.cameras:
         raise CiderError(f"{model_dir}: the COLMAP model has no registered images")

@@ -99,7 +99,7 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Missing colours come back as zeros, missing normals as zeros.  Raises CiderError for a
     missing or unreadable file.
     """
-    import open3d as o3d
+    import open3d as o3d  # here: open3d takes a second to import, and only reading needs it
 
     path = Path(path)
     if not path.is_file():

@@ -61,6 +61,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -68,6 +69,7 @@ from ..geometry import Camera, camera_from_mvsnet
 from ..io.images import read_image
 from ..io.mvsnet import read_cam, read_pair
 from ..io.pfm import read_pfm
+from ..model import FEATURE_OFFSET
 from ..utils import CiderError
 
 IMAGE_DIRS = ("images", "blended_images")
@@ -188,7 +190,6 @@ def intrinsics_for_image(K: np.ndarray, width: int) -> np.ndarray:
 
 def quarter_depth(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H/4, W/4) depth where the network's output pixels look, and its validity (module doc)."""
-    from ..model import FEATURE_OFFSET
 
     H, W = depth.shape
     h, w = H // 4, W // 4
@@ -286,7 +287,6 @@ class MVSDataset(torch.utils.data.Dataset):
             q = depth[y0 // 4:(y0 + ch) // 4, x0 // 4:(x0 + cw) // 4].astype(np.float32)
             valid = np.isfinite(q) & (q > 0)
             return np.where(valid, q, 0.0).astype(np.float32), valid
-        import cv2  # other resolutions: nearest resize to the image first
 
         depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
         return quarter_depth(depth[y0:y0 + ch, x0:x0 + cw])

@@ -21,6 +21,7 @@ The run folder holds::
 """
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import random
@@ -29,10 +30,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..device import pick_device
+from ..model import CIDER, PRESETS, ModelConfig, cider_loss
+from ..model.checkpoint import load_checkpoint, save_checkpoint
+from ..model.ema import update_ema
 from ..utils import CiderError, atomic_path
-from .realdata import DEFAULTS as REAL_DATA_DEFAULTS, AdaptData, batchnorm_modules, self_supervised_loss, validate
+from .dataset import MVSDataset
+from .realdata import DEFAULTS as REAL_DATA_DEFAULTS
+from .realdata import AdaptData, batchnorm_modules, self_supervised_loss, validate
+from .synthetic import SceneConfig, generate_dataset
 
 logger = logging.getLogger("cider")
 
@@ -88,7 +96,6 @@ def _make_optimizer(name: str, params, lr: float):
 def _prepare_data(run: Path, data: str, c: dict, seed: int, progress: bool):
     """Training and validation folders of MVSNet-format scenes."""
     if data == "synthetic":
-        from .synthetic import SceneConfig, generate_dataset
 
         w, h = c["image_size"]
         scfg = SceneConfig(num_views=c["views_per_scene"], width=w, height=h)
@@ -186,11 +193,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     weights (and of batch norm's running statistics), ``a <- ema * a + (1 - ema) * w`` after each
     step, instead of the last step's weights; kept in ``last.pt`` for ``--resume``.
     """
-    from tqdm import tqdm
 
-    from ..model import CIDER, PRESETS, cider_loss
-    from ..model.checkpoint import load_checkpoint, save_checkpoint
-    from .dataset import MVSDataset
 
     if conf not in confs:
         raise CiderError(f"unknown training preset {conf!r} (choose from {', '.join(confs)})")
@@ -270,9 +273,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     opt = _make_optimizer(c["optimizer"], model.parameters(), c["lr"])
     shadow = None
     if ema:
-        import copy
 
-        from ..model.ema import update_ema
 
         shadow = copy.deepcopy(model)
     judged = model if shadow is None else shadow  # the weights that are validated and written
@@ -380,8 +381,6 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
 def export_last(run_dir, output) -> dict:
     """Write the weights of ``RUN/last.pt`` (the latest iteration; their moving average when the
     run has one, ``--ema``) as a cider checkpoint."""
-    from ..model import CIDER, ModelConfig
-    from ..model.checkpoint import save_checkpoint
 
     last = Path(run_dir) / "last.pt"
     if not last.exists():

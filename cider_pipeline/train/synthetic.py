@@ -45,6 +45,7 @@ from ..io.images import write_image
 from ..io.mvsnet import cam_filename, write_cam, write_pair
 from ..io.pfm import write_pfm
 from ..utils import CiderError, write_json
+from ..views import view_selection
 from . import textures as tx
 
 RIGS = ("ring", "hemisphere", "forward", "sideways")
@@ -521,7 +522,6 @@ def sparse_points(depths, cameras, stride: int = 8, rel_tol: float = 0.01):
 
 def select_pairs(depths, cameras, max_sources: int = 10) -> list[list[tuple[int, float]]]:
     """pairs[ref] = [(src, score)] with MVSNet's triangulation-angle score over shared points."""
-    from ..views import view_selection
 
     P, vis = sparse_points(depths, cameras)
     return view_selection(cameras, P, vis, num_sources=max_sources)

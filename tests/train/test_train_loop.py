@@ -107,8 +107,6 @@ def _workspace_with_keypoints(tmp_path):
 
 
 def test_real_val_keypoints_choose_best_pt(tmp_path, monkeypatch):
-    from cider_pipeline import adapt
-
     real = _workspace_with_keypoints(tmp_path)
     run = tmp_path / "run"
     loop.main(run, "tiny", iterations=3, num_scenes=1, progress=False, real_val=[real])
@@ -121,7 +119,7 @@ def test_real_val_keypoints_choose_best_pt(tmp_path, monkeypatch):
     # best.pt is chosen by the real keypoints, not by the synthetic validation
     monkeypatch.setitem(loop.confs, "tiny", {**loop.confs["tiny"], "val_every": 2})
     shares = iter([0.2, 0.6, 0.3, 0.3])  # iterations 2, 4, 6 and the final validation (6)
-    monkeypatch.setattr(adapt, "validate", lambda *a, **k: {"keypoint_within_1": next(shares), "keypoints": 10})
+    monkeypatch.setattr(loop, "validate", lambda *a, **k: {"keypoint_within_1": next(shares), "keypoints": 10})
     run2 = tmp_path / "run2"
     loop.main(run2, "tiny", iterations=6, num_scenes=1, progress=False, real_val=[real])
     _, meta = load_checkpoint(run2 / "best.pt")
@@ -129,22 +127,21 @@ def test_real_val_keypoints_choose_best_pt(tmp_path, monkeypatch):
 
 
 def test_resuming_with_real_val_chooses_best_pt_afresh(tmp_path, monkeypatch):
-    from cider_pipeline import adapt
-
     real = _workspace_with_keypoints(tmp_path)
     run = tmp_path / "run"
     loop.main(run, "tiny", iterations=2, num_scenes=1, progress=False)
     state = torch.load(run / "last.pt", weights_only=True)
     state["best_val"] = 0.99  # a synthetic best no real-keypoint share of this run would beat
     torch.save(state, run / "last.pt")
-    monkeypatch.setattr(adapt, "validate", lambda *a, **k: {"keypoint_within_1": 0.1, "keypoints": 10})
+    monkeypatch.setattr(loop, "validate", lambda *a, **k: {"keypoint_within_1": 0.1, "keypoints": 10})
     loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, resume=True, real_val=[real])
     _, meta = load_checkpoint(run / "best.pt")
     assert meta["extra"]["iteration"] == 4 and meta["extra"]["real_val_within_1"] == 0.1
 
 
 def test_self_supervised_batches_leave_batch_norm_statistics_alone(tmp_path):
-    from cider_pipeline.adapt import AdaptData, confs
+    from cider_pipeline.adapt import confs
+    from cider_pipeline.train.realdata import AdaptData
     from cider_pipeline.model import CIDER
 
     real = _workspace_with_keypoints(tmp_path)

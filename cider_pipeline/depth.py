@@ -197,9 +197,9 @@ def write_color_map(root: Path, view: ws.View, cam: Camera, image: np.ndarray | 
 
 
 def write_view_outputs(root: Path, view: ws.View, depth: np.ndarray, conf: np.ndarray,
-                       cam: Camera, depth_range: tuple[float, float], image: np.ndarray | None = None) -> None:
+                       cam: Camera, depth_range: tuple[float, float], image: np.ndarray | None = None) -> list[Path]:
     """Write a view's depth, confidence, camera, colours, previews and COLMAP-format maps
-    (atomically; ``image``: the decoded photo, if at hand)."""
+    (atomically; ``image``: the decoded photo, if at hand); returns the files written."""
     p = ws.depth_paths(root, view.index)
     write_color_map(root, view, cam, image)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
@@ -213,6 +213,8 @@ def write_view_outputs(root: Path, view: ws.View, depth: np.ndarray, conf: np.nd
     mvsnet.write_cam(p["cam"], cam.extrinsic, cam.K, depth_range[0], depth_range[1])
     write_pfm(p["conf"], conf)
     write_pfm(p["depth"], depth)  # last: its presence (with the record) marks the view done
+    return [p[k] for k in ("color", "depth_png", "conf_png", "cam", "conf", "depth")] + [
+        stereo / "depth_maps" / f"{view.name}.geometric.bin", stereo / "normal_maps" / f"{view.name}.geometric.bin"]
 
 
 def write_colmap_configs(root: Path, views: list[ws.View], num_sources: int) -> None:
@@ -311,6 +313,7 @@ def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tup
     """(to compute: (view, sources, key), up to date: indices, without sources: indices)."""
     by_index = {v.index: v for v in views}
     done = stage.items("views")
+    written = stage.record.get("outputs") or {}
     todo, skipped, no_sources = [], [], []
     for v in views:
         if views_subset is not None and v.index not in views_subset:
@@ -321,7 +324,8 @@ def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tup
             continue
         key = view_key(stage.settings, by_index, v.index, srcs, stage.root)
         p = ws.depth_paths(stage.root, v.index)
-        if stage.item_up_to_date(done, v.index, key, (p["depth"], p["conf"], p["cam"])):
+        if stage.item_up_to_date(done, v.index, key) and not stage.damaged(written.get(str(v.index))) \
+                and all(p[k].exists() for k in ("depth", "conf", "cam")):
             skipped.append(v.index)
         else:
             todo.append((v, srcs, key))
@@ -389,6 +393,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
             raise CiderError(f"{root}: no view has source views to compute depth from")
 
         done = stage.items("views")
+        written = {k: v for k, v in (stage.record.get("outputs") or {}).items() if k in done}
         cache: dict = {}
         tiled = []
         for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
@@ -398,14 +403,16 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
             if was_tiled:
                 tiled.append(v.index)
             if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
-                stage.write_record(settings=stage.settings, views=done)
-            write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
+                written.pop(str(v.index), None)
+                stage.write_record(settings=stage.settings, views=done, outputs=written)
+            files = write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
             done[str(v.index)] = key
-            stage.write_record(settings=stage.settings, views=done)
+            written[str(v.index)] = stage.fingerprints(files)
+            stage.write_record(settings=stage.settings, views=done, outputs=written)
             for i in list(cache):  # keep the cache small: images of nearby views are reused
                 if i not in [v.index] + srcs:
                     del cache[i]
-        stage.write_record(settings=stage.settings, views=done)
+        stage.write_record(settings=stage.settings, views=done, outputs=written)
         for i in skipped:  # up to date, but without a colour map (made by an older cider): add it
             if not ws.depth_paths(root, i)["color"].exists():
                 write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))

@@ -8,8 +8,13 @@ Each stage (sfm, depth, fuse, adapt, ...) does the same things around what it co
    the result on disk was made from exactly those (:meth:`Stage.up_to_date`, or per item, e.g.
    per view, :meth:`Stage.item_up_to_date`);
 4. do the work, writing every file atomically (:mod:`cider_pipeline.utils`);
-5. write the record (:meth:`Stage.write_record`), so that a rerun skips what is done and a
-   changed setting or input redoes exactly what it affects.
+5. write the record (:meth:`Stage.write_record`) with the size and content hash of every file
+   written (:meth:`Stage.fingerprints`), so that a rerun skips what is done, a changed setting
+   or input redoes exactly what it affects, and a finished file damaged on disk since (truncated,
+   zeroed, deleted, replaced by another) is found (:meth:`Stage.damaged`) and made again.
+
+``cider check OUT`` (:func:`damaged_outputs`) verifies every record's files without changing
+anything.
 
 A stage module uses these and stays the story of its own work.
 """
@@ -25,7 +30,7 @@ from typing import Callable, Iterable, Mapping
 from . import __version__
 from . import workspace as ws
 from .lock import workspace_lock
-from .utils import CiderError, settings_hash
+from .utils import CiderError, content_fingerprint, settings_hash
 
 logger = logging.getLogger("cider")
 
@@ -147,3 +152,83 @@ class Stage:
         ``outputs`` exist; always False with ``overwrite``."""
         return (not self.overwrite and done.get(str(item)) == key
                 and all(Path(p).exists() for p in outputs))
+
+    # --- what the stage wrote ------------------------------------------------------------------
+
+    def fingerprints(self, paths: Iterable[Path]) -> dict[str, list]:
+        """``{path relative to the workspace: [size, hash]}`` of files the stage wrote."""
+        return {relative(self.root, p): content_fingerprint(p) for p in paths}
+
+    def damaged(self, recorded: Mapping[str, list] | None) -> list[str]:
+        """The files of ``recorded`` (:meth:`fingerprints`) that are missing or differ, each as
+        ``"PATH (why)"``, with a warning naming it.  An empty or missing ``recorded`` (a record of
+        an older cider, which kept no fingerprints) is trusted."""
+        bad = [f"{p} ({why})" for p, why in check_files(self.root, recorded or {})]
+        for b in bad:
+            logger.warning("%s: %s is damaged; it is made again", self.name, b)
+        return bad
+
+
+def relative(root: Path, path) -> str:
+    """``path`` relative to the workspace ``root`` (as records keep it), or absolute if outside."""
+    path = Path(path)
+    try:
+        return path.resolve().relative_to(Path(root).resolve()).as_posix()
+    except ValueError:
+        return str(path.resolve())
+
+
+def check_files(root: Path, recorded: Mapping[str, list]) -> list[tuple[str, str]]:
+    """``(path, why)`` of each file of ``recorded`` ``{path: [size, hash]}`` that is missing,
+    of another size ("truncated" / "grown") or of other content ("changed")."""
+    bad = []
+    for rel, (size, digest) in recorded.items():
+        p = Path(rel) if Path(rel).is_absolute() else Path(root) / rel
+        if not p.is_file():
+            bad.append((rel, "missing"))
+            continue
+        now = p.stat().st_size
+        if now != size:
+            bad.append((rel, "truncated" if now < size else "grown"))
+        elif content_fingerprint(p)[1] != digest:
+            bad.append((rel, "changed"))
+    return bad
+
+
+def _recorded_files(node) -> dict[str, list]:
+    """Every ``{path: [size, hash]}`` leaf of a record's ``outputs`` (flat, or nested per item)."""
+    out: dict[str, list] = {}
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if (isinstance(v, list) and len(v) == 2 and isinstance(v[0], int) and isinstance(v[1], str)):
+                out[k] = v
+            else:
+                out.update(_recorded_files(v))
+    return out
+
+
+def damaged_outputs(root) -> dict:
+    """What ``cider check`` reports: for every stage record of the workspace ``root``, the files
+    it recorded and those now damaged.  Changes nothing.
+
+    Returns ``{"stages": {stage: {"files": n, "damaged": ["PATH (why)", ...]}}, "unreadable":
+    [records that cannot be read], "damaged": total}``.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise CiderError(f"{root}: workspace folder does not exist")
+    records = sorted((root / ws.RECORDS).glob("*.json")) if (root / ws.RECORDS).is_dir() else []
+    if not records:
+        raise CiderError(f"{root}: no stage records (not a cider workspace, or no stage has finished)")
+    report: dict = {"stages": {}, "unreadable": [], "damaged": 0}
+    for path in records:
+        record = ws.read_record(root, path.stem)
+        if record is None:
+            report["unreadable"].append(relative(root, path))
+            continue
+        files = _recorded_files(record.get("outputs", {}))
+        bad = [f"{p} ({why})" for p, why in check_files(root, files)]
+        report["stages"][path.stem] = {"files": len(files), "damaged": bad}
+        report["damaged"] += len(bad)
+    report["damaged"] += len(report["unreadable"])
+    return report

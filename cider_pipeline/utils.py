@@ -88,6 +88,19 @@ def file_fingerprint(path) -> str:
     return h.hexdigest()[:16]
 
 
+def content_fingerprint(path) -> list:
+    """``[size, hash]`` of a whole file (SHA-256 of every byte, 32 hex digits): what a stage
+    records of each file it wrote, so that a truncated, zeroed or swapped file is found later
+    (:meth:`cider_pipeline.stage.Stage.damaged`).  Reads the file once, in 1 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+            size += len(block)
+    return [size, h.hexdigest()[:32]]
+
+
 def settings_hash(settings: dict) -> str:
     return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
 

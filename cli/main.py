@@ -420,6 +420,30 @@ def _reconstruct(ctx, photos, out, overwrite, o):
 
 
 @cli.command()
+@click.argument("out", type=click.Path())
+@handle_errors
+def check(out):
+    """Verify the workspace OUT: every file a stage recorded is there, whole and unchanged.
+
+    Changes nothing. Lists each damaged file (missing, truncated, changed) by stage and exits
+    with 1 when there is one; rerunning that stage's command makes exactly those files again.
+    """
+    from cider_pipeline.stage import damaged_outputs
+
+    r = damaged_outputs(out)
+    for stage, s in sorted(r["stages"].items()):
+        state = f"{len(s['damaged'])} damaged" if s["damaged"] else "intact"
+        click.echo(f"{stage}: {s['files']} files recorded, {state}")
+        for d in s["damaged"]:
+            click.echo(f"  damaged: {d}  (rerun 'cider {stage} ...' to make it again)")
+    for u in r["unreadable"]:
+        click.echo(f"unreadable record: {u}  (rerun its stage)")
+    if r["damaged"]:
+        _fail(f"{r['damaged']} damaged file(s) in {out}")
+    click.echo(f"check: {out} is intact")
+
+
+@cli.command()
 @click.argument("run_dir", type=click.Path())
 @click.option("--preset", type=click.Choice(["paper", "cpu", "tiny"]), default="paper", show_default=True,
               help="paper: the paper's recipe (N=3, D=192, 640x512, RMSprop 1e-3 x0.9/10k); "

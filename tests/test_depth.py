@@ -213,3 +213,30 @@ def test_depth_leaves_out_sources_far_below_the_best(tiny_workspace, monkeypatch
     assert seen[0] == [1, 5, 2] and r["computed"] == 1
     with pytest.raises(Exception, match="--min-source-score"):
         depth.main(tiny_workspace, min_source_score=1.5, **kw)
+
+
+@pytest.mark.parametrize("kind", ["depth", "conf", "color"])
+@pytest.mark.parametrize("damage", ["truncated", "zeroed", "deleted", "another view's"])
+def test_a_damaged_finished_map_is_found_and_recomputed_to_the_same_bytes(tiny_workspace, kind, damage, caplog):
+    from conftest import run
+
+    root = tiny_workspace
+    args = ("depth", root, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
+    assert run(*args)[0] == 0
+    target, other = ws.depth_paths(root, 1)[kind], ws.depth_paths(root, 2)[kind]
+    original = target.read_bytes()
+    assert other.read_bytes() != original
+    if damage == "truncated":
+        target.write_bytes(original[: len(original) // 2])
+    elif damage == "zeroed":
+        target.write_bytes(bytes(len(original)))
+    elif damage == "deleted":
+        target.unlink()
+    else:
+        target.write_bytes(other.read_bytes())
+    code, out = run("check", root)
+    assert code == 1 and f"depth/{target.name}" in out
+    code, out = run(*args)
+    assert code == 0 and "1 views computed" in out and f"depth/{target.name}" in out  # named in a warning
+    assert target.read_bytes() == original
+    assert run("check", root) == (0, run("check", root)[1]) and "is intact" in run("check", root)[1]

@@ -286,7 +286,7 @@ def test_fountain_real():
 ])
 def test_real_cameras_agree_with_image_matches(name, pair):
     """SIFT matches of two neighbouring views lie on the GT epipolar lines (to ~1 px)."""
-    from cider_pipeline.evaluate import _epipolar_distance, fundamental_from_cameras
+    from cider_pipeline.evaluate.reference import _epipolar_distance, fundamental_from_cameras
 
     root = need(name)
     gt = read_gt_cameras(root / "gt_dense_cameras" if name == "fountain-P11" else root)

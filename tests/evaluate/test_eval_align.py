@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from cider_pipeline.evaluate.align import angle_between_rotations, eval_poses, robust_sim3, umeyama_sim3
+from cider_pipeline.evaluate.align import (angle_between_rotations, apply_sim3, eval_poses, robust_sim3,
+                                          umeyama_sim3)
 from cider_pipeline.geometry import Camera
 from cider_pipeline.utils import CiderError
 from eval_scenes import R_TRUE, S_TRUE, T_TRUE, ring_cameras, rotation, to_other_frame
@@ -18,6 +19,7 @@ def test_umeyama_recovers_a_similarity():
     assert s == pytest.approx(S_TRUE, rel=1e-10)
     np.testing.assert_allclose(R, R_TRUE, atol=1e-10)
     np.testing.assert_allclose(t, T_TRUE, atol=1e-9)
+    np.testing.assert_allclose(apply_sim3((s, R, t), X), S_TRUE * X @ R_TRUE.T + T_TRUE, atol=1e-9)
     # a reflection is never returned
     s, R, t = umeyama_sim3(X, X * [1, 1, -1])
     assert np.linalg.det(R) == pytest.approx(1.0)

@@ -22,6 +22,7 @@ def test_eval_cloud_shifted_copy():
     assert lo["fscore"] == 0.0
     assert hi["mean_accuracy"] == pytest.approx(d) and hi["mean_completeness"] == pytest.approx(d)
     assert hi["overall"] == pytest.approx(d)
+    assert hi["median_accuracy"] == pytest.approx(d) and hi["median_completeness"] == pytest.approx(d)
     # half the cloud missing: precision stays, recall halves
     half = pred[pred[:, 0] < 0.295]
     r = eval_cloud(half, ref, threshold=0.004)
@@ -35,6 +36,9 @@ def test_eval_cloud_shifted_copy():
     assert eval_cloud(out, ref, threshold=0.004)["mean_accuracy"] > 0.001
     empty = eval_cloud(np.zeros((0, 3)), ref, threshold=0.004)
     assert empty["fscore"] == 0.0 and empty["recall"] == 0.0 and empty["points"] == 0
+    assert empty["mean_accuracy"] is None and empty["overall"] is None
+    with pytest.raises(ValueError, match="threshold"):
+        eval_cloud(pred, ref, threshold=0)
 
 
 def test_visual_hull_precision():

@@ -126,3 +126,10 @@ def test_eval_depth_dense():
     mask[20:40] = True
     assert eval_depth_dense(pred, gt, mask)["count"] == 20 * 120
     assert eval_depth_dense(gt, gt)["within_0.5pct"] == 1.0
+    # low confidence counts as no depth, only when a threshold is given
+    conf = np.where(np.arange(120) < 30, 0.1, 0.9)[None] * np.ones(gt.shape)
+    assert eval_depth_dense(gt, gt, conf=conf)["no_depth"] == 0
+    o = eval_depth_dense(gt, gt, conf=conf, min_confidence=0.5)
+    assert o["no_depth"] == pytest.approx(0.25) and o["within_0.5pct"] == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="shapes"):
+        eval_depth_dense(pred[:50], gt)

@@ -1,31 +1,68 @@
-"""The sparse GT reference (cider_pipeline.evaluate.reference) on a rendered sphere and on templeSparseRing."""
+"""The sparse GT reference (cider_pipeline.evaluate.reference): a rendered sphere, templeSparseRing."""
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from cider_pipeline.evaluate.reference import SparseReference, build_sparse_reference
+from cider_pipeline.evaluate.reference import (SparseReference, _epipolar_distance, build_sparse_reference,
+                                              fundamental_from_cameras, select_pairs)
 from cider_pipeline.geometry import Camera, look_at
 from cider_pipeline.io.gtcams import read_gt_cameras
 from cider_pipeline.io.images import write_image
 from cider_pipeline.utils import CiderError
-from eval_scenes import RADIUS, depth_cams, sphere_depth, sphere_reference
+from eval_scenes import RADIUS, depth_cams, ring_cameras, sphere_depth, sphere_reference
 
 TEMPLE = Path(__file__).resolve().parents[2] / "examples" / "templeSparseRing"
 
 
 def test_reference_save_load(tmp_path):
     ref = sphere_reference(depth_cams(2))
-    ref.stats = {"key": "abc", "points": 0}
+    rng = np.random.default_rng(0)
+    ref.points = rng.normal(size=(7, 3))
+    ref.keypoints = {n: rng.normal(size=(len(o), 2)) for n, o in ref.obs.items()}
+    ref.stats = {"key": "abc", "points": 7, "reproj_error_px": {"median": 0.1, "mean": None, "max": 0.5}}
     ref.save(tmp_path / "r.npz")
     back = SparseReference.load(tmp_path / "r.npz")
     assert back.names == ref.names and back.sizes == ref.sizes and back.stats == ref.stats
+    np.testing.assert_array_equal(back.points, ref.points)
     for n in ref.names:
         np.testing.assert_array_equal(back.obs[n], ref.obs[n])
+        np.testing.assert_array_equal(back.keypoints[n], ref.keypoints[n])
+    # without keypoints they load as None
+    ref.keypoints = None
+    ref.save(tmp_path / "r2.npz")
+    assert SparseReference.load(tmp_path / "r2.npz").keypoints is None
     (tmp_path / "bad.npz").write_bytes(b"nonsense")
     with pytest.raises(CiderError, match="bad.npz"):
         SparseReference.load(tmp_path / "bad.npz")
+
+
+# --- GT geometry: pairs and epipolar lines -------------------------------------------------------------
+
+def test_select_pairs_takes_the_nearest_axes_within_the_angle():
+    cams = list(ring_cameras(12).values())   # optical axes about 30 degrees apart around the ring
+    assert select_pairs(cams, 45.0, 2) == sorted([(i, i + 1) for i in range(11)] + [(0, 11)])
+    # the second neighbours (about 60 degrees) join when allowed; a limit of 2 keeps the nearest only
+    assert len(select_pairs(cams, 65.0, None)) == 24
+    assert select_pairs(cams, 65.0, 2) == select_pairs(cams, 45.0, 2)
+    assert select_pairs(cams, 20.0, None) == []
+
+
+def test_fundamental_from_cameras_puts_matches_on_epipolar_lines():
+    cams = ring_cameras(12, W=320, H=240)
+    c1, c2 = cams["v00.png"], cams["v01.png"]
+    X = np.random.default_rng(1).uniform(-0.5, 0.5, (50, 3))
+    x1, _ = c1.project(X)
+    x2, _ = c2.project(X)
+    F = fundamental_from_cameras(c1, c2)
+    h1, h2 = np.hstack([x1, np.ones((50, 1))]), np.hstack([x2, np.ones((50, 1))])
+    assert np.abs(np.sum(h2 * (h1 @ F.T), axis=1)).max() < 1e-9 * np.abs(F).max() * 320 ** 2
+    assert _epipolar_distance(F, x1, x2).max() < 1e-6
+    # a point moved 3 px across its epipolar line is 3 px off
+    line = h1[0] @ F.T
+    moved = x2[:1] + 3.0 * line[:2] / np.hypot(line[0], line[1])
+    assert _epipolar_distance(F, x1[:1], moved)[0] == pytest.approx(3.0, rel=1e-3)
 
 
 # --- the sparse reference on rendered images ---------------------------------------------------------

@@ -11,8 +11,9 @@ cameras: its radius).  Also, free of the alignment, the relative rotation error 
 pair (``R_i R_j^T`` against GT's): where the centres constrain the alignment's rotation poorly
 (a short arc of cameras), it separates pose errors from alignment errors.
 
-The depth and cloud metrics take the alignment as an ``eval_poses`` report, a ``(s, R, t)``
-tuple or a scale alone (:func:`sim3_scale`, :func:`sim3_full`).
+The depth metrics take the alignment as an ``eval_poses`` report, a ``(s, R, t)`` tuple or a
+scale alone (:func:`sim3_scale`, :func:`sim3_full`); the cloud's entry point applies it to the
+cloud (:func:`apply_sim3`).
 """
 from __future__ import annotations
 

@@ -13,12 +13,13 @@ from __future__ import annotations
 import errno
 import functools
 import logging
-import signal
 import sys
 import time
 
 import click
 
+from cli import entry
+from cli.entry import INTERRUPTED
 from cider_pipeline.stage import running
 from cider_pipeline.utils import CiderError
 
@@ -43,22 +44,6 @@ def _fail(msg: str, code: int = 1):
     sys.exit(code)
 
 
-def _on_sigterm(signum, frame):
-    raise KeyboardInterrupt
-
-
-def install_sigterm_handler() -> None:
-    """Make SIGTERM (``kill PID``, a job scheduler's stop) end a run like Ctrl-C does.
-
-    It raises KeyboardInterrupt in the main thread, so the atomic writes delete their temporary
-    files, the workspace lock is released and the exit is 130 with the resume hint.  SIGINT
-    gets Python's own handler back too: a shell starts background jobs (``cider ... &``) with
-    SIGINT ignored, and Python keeps an inherited "ignore", so ``kill -INT`` would do nothing.
-    """
-    signal.signal(signal.SIGTERM, _on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
 _OS_HINTS = {
     errno.ENOSPC: "; free some space and rerun the same command (finished results are kept)",
     errno.EDQUOT: "; free some space and rerun the same command (finished results are kept)",
@@ -77,7 +62,7 @@ def handle_errors(fn):
         except CiderError as e:
             _fail(str(e))
         except KeyboardInterrupt:
-            _fail("interrupted; finished work is kept: rerun the same command to resume", 130)
+            _fail(INTERRUPTED[len("error: "):], 130)
         except MemoryError:
             _fail("out of memory: lower --max-size (or --num-depths), or cap it with --max-memory")
         except OSError as e:
@@ -602,8 +587,7 @@ def eval_cloud_cmd(ply, gt, workspace, image_dir, mask_dir, threshold, output):
 
 
 def main():
-    install_sigterm_handler()
-    cli(obj={})
+    entry.main()
 
 
 if __name__ == "__main__":

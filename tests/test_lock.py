@@ -242,7 +242,8 @@ def test_sigterm_exits_130_and_cleans_up(tmp_path, uses_pycolmap):
     p = python(f"""
         import time
         from pathlib import Path
-        from cli.main import handle_errors, install_sigterm_handler
+        from cli.entry import install_sigterm_handler
+        from cli.main import handle_errors
         from cider_pipeline.lock import workspace_lock
         from cider_pipeline.utils import atomic_path, import_pycolmap
 

@@ -330,6 +330,45 @@ def fuse(out, output, overwrite, **o):
         _report_fuse(_run_fuse(out, o, overwrite, output))
 
 
+MESH_PRESET_HELP = ("Mesh preset: fast (Poisson depth 8, at most 200k triangles), default (depth 10) "
+                    "or high (depth 11).")
+
+
+def _run_mesh(out, overwrite, preset="default", **kw):
+    from cider_pipeline import mesh
+
+    return mesh.main(out, preset, overwrite=overwrite, **kw)
+
+
+def _report_mesh(s):
+    state = "up to date (skipped; --overwrite to redo): " if s.get("skipped") else ""
+    click.echo(f"mesh: {state}{s['num_vertices']} vertices, {s['num_triangles']} triangles "
+               f"written to {s['output']}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path())
+@click.option("--mesh-preset", type=click.Choice(["fast", "default", "high"]), default="default",
+              show_default=True, help=MESH_PRESET_HELP)
+@click.option("--depth", type=int, default=None, help="Poisson octree depth (default: the preset's).")
+@click.option("--trim", type=float, default=None,
+              help="Share of vertices of lowest density removed (default 0.02; 0: none).")
+@click.option("--max-triangles", type=int, default=None, help="Decimate to this many triangles (0: no decimation).")
+@click.option("--format", "fmt", type=click.Choice(["ply", "obj", "glb"]), default="ply", show_default=True,
+              help="Write OUT/mesh.FORMAT.")
+@click.option("--overwrite", is_flag=True, help="Mesh again even when the mesh is up to date.")
+@handle_errors
+def mesh(out, mesh_preset, fmt, overwrite, **kw):
+    """A coloured triangle mesh OUT/mesh.ply from the fused cloud OUT/fused.ply.
+
+    Screened Poisson with the cloud's normals, trimmed to what the cloud supports: the
+    lowest-density vertices, what lies outside the cloud's box and what is far from every
+    point are removed, so holes stay open. Vertex colours from the nearest points.
+    """
+    with workspace_lock(out, create=False):
+        _report_mesh(_run_mesh(out, overwrite, mesh_preset, format=fmt, **kw))
+
+
 ADAPT_HELP = {
     "preset": "Adapt preset: default (300 iterations, 256x192 crops, N=4, D=64, at most 10 min) "
               "or fast (100 iterations, 192x160, N=3, D=48, at most 4 min).",
@@ -381,11 +420,14 @@ def adapt(out, preset, checkpoint, device, overwrite, **kw):
               help="Run `cider adapt` (self-supervised fine-tuning on these photos) before depth.")
 @click.option("--adapt-preset", type=click.Choice(["fast", "default"]), default="default", show_default=True,
               help="Preset of --adapt.")
+@click.option("--mesh", "do_mesh", is_flag=True, help="Run `cider mesh` (a triangle mesh) after fuse.")
+@click.option("--mesh-preset", type=click.Choice(["fast", "default", "high"]), default="default",
+              show_default=True, help="Preset of --mesh.")
 @click.option("--overwrite", is_flag=True, help="Redo every stage.")
 @click.pass_context
 @handle_errors
 def reconstruct(ctx, photos, out, overwrite, **o):
-    """Everything: sfm, (adapt,) depth and fuse from PHOTOS into the workspace OUT.
+    """Everything: sfm, (adapt,) depth and fuse (and --mesh) from PHOTOS into the workspace OUT.
 
     Stages already done are skipped, so an interrupted run resumes where it stopped.
     """
@@ -411,6 +453,10 @@ def _reconstruct(ctx, photos, out, overwrite, o):
     f = _run_fuse(out, o, overwrite)
     times["fuse"] = time.time() - t
     _report_fuse(f)
+    if o.get("do_mesh"):
+        t = time.time()
+        _report_mesh(_run_mesh(out, overwrite, o["mesh_preset"]))
+        times["mesh"] = time.time() - t
     click.echo("summary: "
                f"{s.get('images', '?')} images found, {s.get('registered', '?')} registered, "
                f"{d['computed'] + d['skipped']} views with depth, {f.get('num_points', 0)} points fused; "

@@ -1,0 +1,135 @@
+"""cider mesh: analytic surfaces sampled into a fused.ply, meshed and measured against the closed form."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from conftest import one_line_error, run
+
+from cider_pipeline import mesh
+from cider_pipeline.io.ply import write_ply
+
+CENTRE = np.array([0.3, -0.2, 1.5])
+RADIUS = 2.0
+CAP = 0.8      # the sampled sphere has no points where (z - cz) / r > CAP: a hole at the top
+RED, BLUE = (200, 30, 30), (30, 30, 200)
+DEPTH = 6      # small Poisson grids keep the tests fast
+
+
+def sphere_cloud(n=3000, seed=0):
+    """Points of the sphere (CENTRE, RADIUS) without its top cap, outward normals, the upper half
+    red and the lower blue."""
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 2] < CAP]
+    colors = np.where(d[:, 2:3] > 0, RED, BLUE).astype(np.uint8)
+    return CENTRE + RADIUS * d, colors, d
+
+
+def box_cloud(n=3000, seed=0):
+    """Points on the faces of the cube [-1, 1]^3 with outward face normals, grey."""
+    rng = np.random.default_rng(seed)
+    face, uv = rng.integers(0, 6, n), rng.uniform(-1, 1, (n, 2))
+    axis, side = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+    points, normals = np.zeros((n, 3)), np.zeros((n, 3))
+    for a in range(3):
+        k, (u, v) = axis == a, [b for b in range(3) if b != a]
+        points[k, a], points[k, u], points[k, v] = side[k], uv[k, 0], uv[k, 1]
+        normals[k, a] = side[k]
+    return points, np.full((n, 3), 128, np.uint8), normals
+
+
+def workspace(tmp_path, cloud):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    write_ply(tmp_path / "fused.ply", *cloud)
+    return tmp_path
+
+
+def read_mesh(path):
+    m = o3d.io.read_triangle_mesh(str(path))
+    return np.asarray(m.vertices), np.round(np.asarray(m.vertex_colors) * 255).astype(int), np.asarray(m.triangles)
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh(tmp_path_factory):
+    root = workspace(tmp_path_factory.mktemp("sphere"), sphere_cloud())
+    summary = mesh.main(root, depth=DEPTH, progress=False)
+    return root, summary, read_mesh(root / "mesh.ply")
+
+
+def test_sphere_mesh_lies_on_the_sphere(sphere_mesh):
+    _, summary, (vertices, _, triangles) = sphere_mesh
+    assert summary["num_vertices"] == len(vertices) > 1000 and summary["num_triangles"] == len(triangles)
+    err = np.abs(np.linalg.norm(vertices - CENTRE, axis=1) - RADIUS) / RADIUS
+    assert np.percentile(err, 95) < 0.005 and err.max() < 0.025, (np.percentile(err, 95), err.max())
+
+
+def test_sphere_hole_stays_open(sphere_mesh):
+    root, _, (vertices, _, _) = sphere_mesh
+    height = (vertices[:, 2] - CENTRE[2]) / RADIUS
+    assert height.max() < 0.9, height.max()          # nothing over the cap (the rim is at 0.8)
+    # while Poisson itself closes it: the trimming is what keeps it open
+    points, _, normals = sphere_cloud()
+    raw, _ = mesh.poisson(points, normals, DEPTH)
+    assert ((np.asarray(raw.vertices)[:, 2] - CENTRE[2]) / RADIUS > 0.95).sum() > 10
+
+
+def test_sphere_colours_are_carried(sphere_mesh):
+    _, _, (vertices, colors, _) = sphere_mesh
+    height = (vertices[:, 2] - CENTRE[2]) / RADIUS
+    assert (colors[height > 0.05] == RED).all() and (colors[height < -0.05] == BLUE).all()
+
+
+def test_box_mesh_lies_on_the_box(tmp_path):
+    root = workspace(tmp_path, box_cloud())
+    mesh.main(root, depth=DEPTH, progress=False)
+    vertices, colors, _ = read_mesh(root / "mesh.ply")
+    q = np.abs(vertices) - 1
+    err = np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0))
+    # Poisson rounds the edges and corners by about a grid cell (1/32 of the box at depth 6)
+    assert np.percentile(err, 95) < 0.02 and err.max() < 0.05, (np.percentile(err, 95), err.max())
+    assert (colors == 128).all()
+
+
+def test_decimation_to_a_triangle_budget(tmp_path):
+    root = workspace(tmp_path, box_cloud())
+    summary = mesh.main(root, depth=DEPTH, max_triangles=1000, format="obj", progress=False)
+    vertices, _, triangles = read_mesh(root / "mesh.obj")
+    assert summary["num_triangles"] == len(triangles) <= 1000 and len(triangles) > 500
+    assert np.abs(vertices).max() < 1.1
+
+
+def test_cli_mesh_resumes_and_overwrite_redoes_it(tmp_path):
+    root = workspace(tmp_path, sphere_cloud(1500))
+    code, out = run("mesh", root, "--depth", DEPTH)
+    assert code == 0 and "written to" in out and "up to date" not in out, out
+    first, mtime = (root / "mesh.ply").read_bytes(), (root / "mesh.ply").stat().st_mtime_ns
+    assert (root / "records" / "mesh.json").exists()
+    code, out = run("mesh", root, "--depth", DEPTH)
+    assert code == 0 and "up to date" in out, out
+    assert (root / "mesh.ply").stat().st_mtime_ns == mtime
+    code, out = run("mesh", root, "--depth", DEPTH, "--overwrite")
+    assert code == 0 and "up to date" not in out, out
+    assert (root / "mesh.ply").stat().st_mtime_ns != mtime
+    assert (root / "mesh.ply").read_bytes() == first  # single-threaded Poisson: the same bytes
+    # a changed setting redoes it too
+    code, out = run("mesh", root, "--depth", DEPTH, "--trim", 0)
+    assert code == 0 and "up to date" not in out, out
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "run 'cider fuse' first"),
+    ("tiny", "too few to mesh"),
+    ("no normals", "no normals"),
+    ("not a ply", "not a PLY file"),
+])
+def test_cli_mesh_bad_cloud_is_one_line_error(tmp_path, case, message):
+    points, colors, normals = sphere_cloud(1500)
+    if case == "tiny":
+        write_ply(tmp_path / "fused.ply", points[:50], colors[:50], normals[:50])
+    elif case == "no normals":
+        write_ply(tmp_path / "fused.ply", points, colors)
+    elif case == "not a ply":
+        (tmp_path / "fused.ply").write_bytes(b"\x00garbage" * 100)
+    code, out = run("mesh", tmp_path)
+    assert code == 1 and message in one_line_error(out), out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ([] if case == "missing" else ["fused.ply"])

@@ -19,8 +19,8 @@ the colour of its nearest cloud point.  Poisson runs single-threaded: open3d's m
 solve gives slightly different vertices from run to run, the single-threaded one the same
 bytes for the same cloud and settings.
 
-The result is written atomically as PLY (binary, colours and normals), OBJ or GLB
-(open3d's writers), and recorded in ``OUT/records/mesh.json`` with the cloud's fingerprint
+The result is written atomically as PLY (binary, colours and normals) or OBJ (open3d's
+writers) or GLB (:mod:`cider_pipeline.io.gltf`), and recorded in ``OUT/records/mesh.json`` with the cloud's fingerprint
 and the settings, so a rerun with the same cloud and settings keeps it.
 """
 from __future__ import annotations
@@ -34,6 +34,7 @@ import open3d as o3d
 from tqdm import tqdm
 
 from . import workspace as ws
+from .io.gltf import write_glb
 from .io.ply import read_ply
 from .stage import Stage, resolve_preset, running
 from .utils import CiderError, atomic_path, file_fingerprint
@@ -167,7 +168,7 @@ def low_density(density: np.ndarray, trim: float) -> np.ndarray:
 def median_spacing(points: np.ndarray) -> float:
     """The median distance of a cloud point to its nearest other point (on an even sample)."""
     sample = points[:: max(1, len(points) // SPACING_SAMPLE)]
-    index, dist = nearest(points, sample, k=2)
+    _, dist = nearest(points, sample, k=2)
     spacing = float(np.median(dist[:, 1]))
     return spacing if spacing > 0 else float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) * 1e-3
 
@@ -199,11 +200,20 @@ def color_from_cloud(mesh, points: np.ndarray, colors: np.ndarray) -> None:
 
 
 def write_mesh(path: Path, mesh) -> None:
-    """Write ``mesh`` to ``path`` atomically in the format its suffix names (open3d)."""
+    """Write ``mesh`` to ``path`` atomically in the format its suffix names: GLB with
+    :func:`~cider_pipeline.io.gltf.write_glb`, PLY and OBJ with open3d."""
+    if path.suffix == ".glb":
+        colors = np.round(np.asarray(mesh.vertex_colors) * 255).astype(np.uint8)
+        write_glb(path, np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors, np.asarray(mesh.vertex_normals))
+        return
     with atomic_path(path) as tmp, o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
                                           write_vertex_normals=True, write_vertex_colors=True):
             raise CiderError(f"{path}: open3d could not write the mesh")
+        if path.suffix == ".obj":  # open3d names the object after the file: the temporary one
+            text = Path(tmp).read_text().replace(f"# object name: {Path(tmp).stem}\n",
+                                                 f"# object name: {path.stem}\n", 1)
+            Path(tmp).write_text(text)
 
 
 def _summary(root: Path, record: dict) -> dict:

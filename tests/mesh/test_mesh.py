@@ -6,6 +6,7 @@ import pytest
 from conftest import one_line_error, run
 
 from cider_pipeline import mesh
+from cider_pipeline.io.gltf import srgb_to_linear
 from cider_pipeline.io.ply import write_ply
 
 CENTRE = np.array([0.3, -0.2, 1.5])
@@ -96,6 +97,16 @@ def test_decimation_to_a_triangle_budget(tmp_path):
     vertices, _, triangles = read_mesh(root / "mesh.obj")
     assert summary["num_triangles"] == len(triangles) <= 1000 and len(triangles) > 500
     assert np.abs(vertices).max() < 1.1
+    assert "# object name: mesh\n" in (root / "mesh.obj").read_text()  # not the temporary file's name
+
+
+def test_glb_is_read_back_with_linear_colours(tmp_path):
+    root = workspace(tmp_path, box_cloud())
+    summary = mesh.main(root, depth=DEPTH, format="glb", progress=False)
+    m = o3d.io.read_triangle_mesh(str(root / "mesh.glb"))  # assimp's glTF reader
+    assert len(m.triangles) == summary["num_triangles"] and len(m.vertices) == summary["num_vertices"]
+    assert np.abs(np.asarray(m.vertices)).max() < 1.1
+    assert np.allclose(np.asarray(m.vertex_colors), srgb_to_linear(128 / 255), atol=1e-6)
 
 
 def test_cli_mesh_resumes_and_overwrite_redoes_it(tmp_path):

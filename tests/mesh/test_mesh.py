@@ -1,9 +1,11 @@
 """cider mesh: analytic surfaces sampled into a fused.ply, meshed and measured against the closed form."""
+import shutil
+
 import numpy as np
 import open3d as o3d
 import pytest
 
-from conftest import one_line_error, run
+from conftest import EXAMPLE, one_line_error, run
 
 from cider_pipeline import mesh
 from cider_pipeline.io.gltf import srgb_to_linear
@@ -111,8 +113,10 @@ def test_glb_is_read_back_with_linear_colours(tmp_path):
 
 def test_cli_mesh_resumes_and_overwrite_redoes_it(tmp_path):
     root = workspace(tmp_path, sphere_cloud(1500))
+    (root / ".mesh.abcd1234.tmp.ply").write_bytes(b"ply")  # what a killed run left
     code, out = run("mesh", root, "--depth", DEPTH)
     assert code == 0 and "written to" in out and "up to date" not in out, out
+    assert not (root / ".mesh.abcd1234.tmp.ply").exists()
     first, mtime = (root / "mesh.ply").read_bytes(), (root / "mesh.ply").stat().st_mtime_ns
     assert (root / "records" / "mesh.json").exists()
     code, out = run("mesh", root, "--depth", DEPTH)
@@ -144,3 +148,21 @@ def test_cli_mesh_bad_cloud_is_one_line_error(tmp_path, case, message):
     code, out = run("mesh", tmp_path)
     assert code == 1 and message in one_line_error(out), out
     assert sorted(p.name for p in tmp_path.iterdir()) == ([] if case == "missing" else ["fused.ply"])
+
+
+@pytest.mark.slow
+def test_reconstruct_mesh_on_six_photos(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i in range(6, 12):
+        shutil.copy(EXAMPLE / f"templeSR{i:04d}.png", photos)
+    out = tmp_path / "out"
+    code, output = run("reconstruct", photos, out, "--sfm-preset", "fast", "--depth-preset", "fast",
+                       "--max-size", 320, "--num-depths", 64, "--mesh", "--mesh-preset", "fast")
+    assert code == 0 and "mesh: " in output and "mesh " in output.split("summary:")[1], output
+    vertices, _, triangles = read_mesh(out / "mesh.ply")
+    points, _, _ = mesh.read_cloud(out / "fused.ply")
+    assert len(triangles) > 100
+    # the trimmed surface keeps to the cloud: no vertex beyond the distance cut
+    gap = mesh.confs["fast"]["max_gap"] * mesh.median_spacing(points)
+    assert mesh.nearest(points, vertices)[1].max() <= 1.001 * gap  # (float32 in the PLY)

@@ -6,7 +6,8 @@ uninterrupted run time (so loading, the kernels, writing, SfM's threads and fusi
 hit), then checks:
 
 * the exit: 130 after SIGINT / SIGTERM (or 0 when the stage had finished), killed after
-  SIGKILL; anything else (a segmentation fault, a traceback) is a **crash**;
+  SIGKILL; anything else (a segmentation fault, a traceback) is a **crash**, except a signal
+  that lands in the interpreter's own start-up, before cider's entry point runs (counted apart);
 * after SIGINT / SIGTERM: the lock released and no temporary file left;
 * a rerun of the same command exits 0, and its outputs are the same bytes as an
   uninterrupted run's (depth maps, confidence, colours and ``fused.ply``; for SfM, whose
@@ -109,8 +110,11 @@ def one_try(base: Path, state: dict, stage: str, sig: str, delay: float, work: P
     _, err = p.communicate(timeout=600)
     code = p.returncode
     expected = {0} | ({-signal.SIGKILL} if sig == "KILL" else {130})
+    # a signal in the interpreter's own start-up (site, the editable install's finder), before
+    # cider's entry point has run and set its handlers: Python's default reply, not cider's
+    startup = code not in expected and "cli/entry.py" not in err and "<frozen site>" in err
     r = {"stage": stage, "signal": sig, "delay_s": round(delay, 3), "exit": code,
-         "crash": code not in expected, "finished_first": finished_first}
+         "crash": code not in expected and not startup, "startup": startup, "finished_first": finished_first}
     if r["crash"]:
         r["stderr"] = err[-1500:]
     if sig != "KILL":
@@ -160,21 +164,24 @@ def main():
     table = {}
     for r in results:
         row = table.setdefault((r["stage"], r["signal"]), {"tries": 0, "crashes": 0, "lost": 0, "failed": 0,
-                                                           "finished_first": 0})
+                                                           "finished_first": 0, "startup": 0})
+        row["startup"] += r["startup"]
         row["tries"] += 1
         row["crashes"] += r["crash"]
         row["lost"] += len(r["lost"])
         row["failed"] += not r["ok"]
         row["finished_first"] += r["finished_first"]
-    print("\n| stage | signal | tries | crashes | files lost | other failures | finished before the signal |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| stage | signal | tries | crashes | files lost | other failures | finished before the signal "
+          "| in Python's start-up |")
+    print("|---|---|---|---|---|---|---|---|")
     for (stage, sig), row in sorted(table.items()):
         print(f"| {stage} | {sig} | {row['tries']} | {row['crashes']} | {row['lost']} | "
-              f"{row['failed'] - row['crashes']} | {row['finished_first']} |")
+              f"{row['failed'] - row['crashes']} | {row['finished_first']} | {row['startup']} |")
     total = {"tries": len(results), "crashes": sum(r["crash"] for r in results),
-             "lost": sum(len(r["lost"]) for r in results), "failed": sum(not r["ok"] for r in results)}
+             "lost": sum(len(r["lost"]) for r in results), "failed": sum(not r["ok"] for r in results),
+             "startup": sum(r["startup"] for r in results)}
     print(f"\ntotal: {total['tries']} tries, {total['crashes']} crashes, {total['lost']} files lost, "
-          f"{total['failed']} failed")
+          f"{total['failed']} failed; {total['startup']} landed in Python's own start-up")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"times": state["times"], "total": total, "tries": results}, indent=1))

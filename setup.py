@@ -1,8 +1,8 @@
 """Builds the optional compiled kernels; everything else is in pyproject.toml.
 
 - ``cider_pipeline/_fusekernel.c``: fusion's per-pixel work (cider_pipeline/fusekernel.py);
-- ``cider_pipeline/model/_agckernel.c``: the AGC cost volume of CPU inference
-  (cider_pipeline/model/agckernel.py).
+- ``cider_pipeline/model/engine/_agckernel.c``: the kernels of CPU inference, the AGC cost volume
+  among them (cider_pipeline/model/engine/agckernel.py).
 
 ``optional=True``: without a working C compiler the install still succeeds (setuptools warns)
 and the numpy / torch code runs instead, with the same results (cider_pipeline/ckernel.py).
@@ -17,4 +17,4 @@ from setuptools import Extension, setup
 flags = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 setup(ext_modules=[Extension(name, [source], extra_compile_args=flags, optional=True) for name, source in (
     ("cider_pipeline._fusekernel", "cider_pipeline/_fusekernel.c"),
-    ("cider_pipeline.model._agckernel", "cider_pipeline/model/_agckernel.c"))])
+    ("cider_pipeline.model.engine._agckernel", "cider_pipeline/model/engine/_agckernel.c"))])

@@ -344,7 +344,8 @@ def conv_layer(args) -> dict:
     of ``--repeats``, alternating, in this process."""
     import torch
 
-    from cider_pipeline.model import agckernel, network
+    from cider_pipeline.model import network
+    from cider_pipeline.model.engine import agckernel
 
     w, h = (int(x) // 4 for x in args.size.split("x"))
     x = torch.randn(1, args.cin, args.planes, h, w).contiguous(memory_format=torch.channels_last_3d)

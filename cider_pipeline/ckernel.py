@@ -1,4 +1,4 @@
-"""Loading the optional compiled kernels (``_fusekernel.c``, ``model/_agckernel.c``) with ctypes.
+"""Loading the optional compiled kernels (``_fusekernel.c``, ``model/engine/_agckernel.c``) with ctypes.
 
 ``setup.py`` builds each as an *optional* extension: where no C compiler is found the install
 still succeeds and the code runs its numpy / torch path instead, slower, with the same results

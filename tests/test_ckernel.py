@@ -13,7 +13,7 @@ def test_the_kernels_are_built_where_a_compiler_is():
     """setup.py builds them as optional extensions: with a C compiler on the machine they must be
     there (a failed build would silently leave fusion and the network on their slower paths)."""
     from cider_pipeline import fusekernel
-    from cider_pipeline.model import agckernel
+    from cider_pipeline.model.engine import agckernel
 
     cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]  # setuptools' choice
     if shutil.which(cc) is None:

@@ -12,7 +12,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from . import agckernel
+from .engine import agckernel
 from . import geometry as _geometry
 from .geometry import homography_warp
 

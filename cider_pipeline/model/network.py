@@ -23,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import agckernel
+from .engine import agckernel
 from .config import FEATURE_CHANNELS, ModelConfig
 from .cost_volume import build_cost_volume
 from .geometry import FEATURE_STRIDE, Number, depth_hypotheses, feature_intrinsics

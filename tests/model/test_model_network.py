@@ -254,7 +254,8 @@ def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(
     """What `cider depth` runs (BatchNorm folded, channels-last 3D, float32, default slabs; with
     the compiled convolutions where the CPU has AVX-512, with oneDNN's fused operators and the
     compiled skip sums, or with neither) against the unoptimised network with gradients on."""
-    from cider_pipeline.model import agckernel, network
+    from cider_pipeline.model import network
+    from cider_pipeline.model.engine import agckernel
     from cider_pipeline.model.optimize import for_inference
     torch.manual_seed(0)
     model = _random_bn_stats(CIDER(PRESETS["cider"])).eval()
@@ -352,7 +353,7 @@ def test_residual_block_on_the_kernel_computes_each_plane_once_and_frees_the_chu
     once (the ring of planes keeps what the next layer reads), the cost volume's chunks are freed
     as soon as layer 9 has passed them, and the result is the plain block's."""
     import weakref
-    from cider_pipeline.model import agckernel
+    from cider_pipeline.model.engine import agckernel
     from cider_pipeline.model.optimize import for_inference
     if agckernel.LIB is None or not agckernel.LIB.cider_conv_fast(16):
         pytest.skip("no fast convolution kernel here (not built, or no AVX-512)")

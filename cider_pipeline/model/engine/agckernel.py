@@ -1,10 +1,14 @@
-"""The compiled AGC cost volume of the CPU inference path (``_agckernel.c``), or None.
+"""The compiled kernels of the CPU inference path (``_agckernel.c``), loaded with ctypes, or None.
 
-One pass per plane and pixel instead of ``grid_sample``, a product and a group sum per source:
-no warped (C, planes, H, W) temporary, about 2.7x faster than that path at 200x144 features
-(docs/BENCHMARKS.md), the same values to float32 rounding (``tests/model/test_agckernel.py``).
-Built by ``setup.py`` as an optional extension (:mod:`cider_pipeline.ckernel`);
-``CIDER_AGC_KERNEL=0`` in the environment chooses the torch path even where it is built.
+The AGC cost volume in one pass per plane and pixel instead of ``grid_sample``, a product and a
+group sum per source: no warped (C, planes, H, W) temporary, faster than that path
+(docs/BENCHMARKS.md), the same values to float32 rounding
+(``tests/model/engine/test_engine_agckernel.py``).  Beside it the streamed regularisation's
+kernels: the U-Nets' skip sum and ReLU (:func:`add_relu_rows`), the output heads
+(:func:`head_conv`), the residual block's convolutions (:func:`conv_planes`) and the U-Nets'
+transposed ones (:func:`deconv_planes`).  Built by ``setup.py`` as an optional extension
+(:mod:`cider_pipeline.ckernel`); ``CIDER_AGC_KERNEL=0`` in the environment chooses the torch
+paths even where it is built.
 """
 from __future__ import annotations
 
@@ -15,8 +19,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .. import ckernel
-from .geometry import source_rays
+from ... import ckernel
+from ..geometry import source_rays
 
 VERSION = 3  # cider_agckernel_version() of the source beside this file
 ENV = "CIDER_AGC_KERNEL"
@@ -26,7 +30,7 @@ _P, _I = ctypes.c_void_p, ctypes.c_int64
 
 
 def load():
-    lib = ckernel.load("cider_pipeline.model._agckernel", "cider_agckernel_version", VERSION, ENV)
+    lib = ckernel.load("cider_pipeline.model.engine._agckernel", "cider_agckernel_version", VERSION, ENV)
     if lib is not None:
         lib.cider_agc_volume.argtypes = [_P, _P, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P, _I, _I, _P]
         lib.cider_agc_volume.restype = ctypes.c_int
@@ -127,7 +131,7 @@ def _run_all(run, tasks: list, threads: int) -> None:
 def add_relu_rows(dst: Tensor, src: Tensor) -> None:
     """``dst = relu(dst + src)`` in place, in one pass, for float32 CPU tensors of one shape
     (..., n0, n1, L) whose last dimension is dense (stride 1) in both: the rows of W x C floats of
-    a slab of the U-Nets' channels-last skip tensors (``network.DeconvBn3d.add_relu_into``).
+    a slab of the U-Nets' channels-last skip tensors (``streamed.deconv_add_relu``).
     Leading dimensions loop in Python; ``n0`` is split over ``torch.get_num_threads()`` threads."""
     if LIB is None:
         raise RuntimeError("the compiled kernel is not loaded")
@@ -158,7 +162,7 @@ def head_conv(x: Tensor, weight: Tensor) -> Tensor:
     """``conv3d(x, weight, padding=1).squeeze(1)`` for an output head (one channel, no bias): x
     (B, C, D, H, W) channels-last 3D, weight (1, C, 3, 3, 3); returns (B, D, H, W).  The planes
     run in ``torch.get_num_threads()`` threads.  Equal to the convolution to float32 rounding
-    (``tests/model/test_agckernel.py``)."""
+    (``tests/model/engine/test_engine_agckernel.py``)."""
     if not head_usable(x, weight):
         raise ValueError("head_conv: see head_usable")
     B, C, D, H, W = x.shape
@@ -201,7 +205,7 @@ def conv_planes(src: Sequence[int], dst: Sequence[int], H: int, W: int, cin: int
     with ``add`` the output is added into ``dst``'s planes, then with ``relu`` rectified.  The
     addresses of planes no output plane reads may be 0.  The rows run in
     ``torch.get_num_threads()`` threads.  Equal to the convolution to float32 rounding
-    (``tests/model/test_agckernel.py``)."""
+    (``tests/model/engine/test_engine_agckernel.py``)."""
     wt, bias = weights
     D, cout = len(src), wt.shape[-1]
     if len(dst) != D or tuple(wt.shape) != (27, cin, cout) or wt.dtype != torch.float32 or not 0 <= d0 <= d1 <= D:

@@ -2,9 +2,9 @@
  * for every depth plane and reference pixel, each source's features sampled bilinearly at the
  * pixel's projection (grid_sample(align_corners=False, padding_mode='zeros')), their per-group
  * inner products with the reference's features, averaged over the group's channels and over the
- * sources.  cost_volume._cost_volume_lowmem computes the same with grid_sample, a product and a
- * sum per source and a (C, planes, H, W) temporary; here no temporary exists (tests/model/
- * test_agckernel.py: equal to it within float32 rounding).
+ * sources.  The torch path of engine/volume.py computes the same with grid_sample, a product and
+ * a sum per source and a (C, planes, H, W) temporary; here no temporary exists (tests/model/
+ * engine/test_engine_agckernel.py: equal to it within float32 rounding).
  *
  * Also the U-Nets' fused skip sum and ReLU (cider_add_relu_rows), the output heads
  * (cider_head_conv), the residual block's convolutions (cider_conv3) and the U-Nets' transposed
@@ -125,9 +125,9 @@ static int agc_volume_base(const float *ref, const float *const *srcs, int64_t S
 }
 
 /* On x86-64 with gcc or clang, the same code compiled for AVX2 as well, chosen at run time where
- * the CPU has it: a group of 8 channels is one 8-lane register.  About 1.6 x faster on the
- * kernel (docs/BENCHMARKS.md).  No fused multiply-adds (-ffp-contract=off, and no "fma"
- * target): both versions give the same bits. */
+ * the CPU has it: a group of 8 channels is one 8-lane register (the gain: docs/BENCHMARKS.md).
+ * No fused multiply-adds (-ffp-contract=off, and no "fma" target): both versions give the same
+ * bits. */
 #ifdef CIDER_X86_VERSIONS
 __attribute__((target("avx2"))) static int agc_volume_avx2(
     const float *ref, const float *const *srcs, int64_t S, int64_t Hs, int64_t Ws, int64_t H, int64_t W,
@@ -165,7 +165,7 @@ CIDER_EXPORT int cider_agc_set_isa(int isa)
 #endif
 }
 
-/* The U-Nets' skip sums of the inference path (network.DeconvBn3d.add_relu_into): for each of
+/* The U-Nets' skip sums of the inference path (engine/streamed.py, deconv_add_relu): for each of
  * n0 x n1 rows of len floats, dst = max(dst + src, 0) in one pass (torch's add_ and relu_ take
  * two).  Row (i, j) starts at dst + i ds0 + j ds1 and src + i ss0 + j ss1 (in floats); rows may
  * not overlap. */
@@ -183,8 +183,8 @@ CIDER_EXPORT void cider_add_relu_rows(float *dst, const float *src, int64_t n0, 
         }
 }
 
-/* The output heads of the inference path (network.head_by_planes): a 3x3x3 convolution with zero
- * padding 1 from C channels to one, no bias.  x (D, H, W, C) channels-last, w (27, C) in the
+/* The output heads of the inference path (engine/ops.py, head_by_planes): a 3x3x3 convolution
+ * with zero padding 1 from C channels to one, no bias.  x (D, H, W, C) channels-last, w (27, C) in the
  * order (depth tap, row tap, column tap, channel), out (D, H, W); this call writes planes d0 to
  * d1 - 1.  oneDNN runs a convolution to one (or three) channels at a fraction of its rate; here,
  * with AVX-512 and C = 16, the 27 taps' weights stay in registers and 8 voxels of a row
@@ -287,8 +287,8 @@ CIDER_EXPORT int cider_head_conv(const float *x, int64_t D, int64_t H, int64_t W
     return 0;
 }
 
-/* The stride-1 3x3x3 convolutions of the inference path's residual block (network.ResidualBlock3D.
- * streamed): zero padding 1, Cin channels in, Cout = 16 or 32 out, plus a bias, optionally added
+/* The stride-1 3x3x3 convolutions of the inference path's residual block (engine/streamed.py,
+ * residual_block): zero padding 1, Cin channels in, Cout = 16 or 32 out, plus a bias, optionally added
  * into the output (out += conv + bias) and / or followed by a ReLU.  Input and output are given
  * plane by plane: in[p] / out[p] point to plane p (H, W, C channels-last) of a D-plane volume, so
  * that the planes may lie in separate chunks or in a ring of a few planes (in[p] of a plane no
@@ -298,10 +298,8 @@ CIDER_EXPORT int cider_head_conv(const float *x, int64_t D, int64_t H, int64_t W
  * AVX-512 only (cider_conv_fast).  The output channels are one or two 16-lane registers per
  * voxel; 12 voxels of a row accumulate at once, and each input value, broadcast once, serves the
  * three column taps.  The rows run outermost and the planes inside them, so that the few input
- * rows that a row of every plane of the call reads stay in the L2 cache (plane by plane it was
- * slower than oneDNN): for one 16-channel layer of 14 planes of 400 x 300 on two cores, 296-303
- * GFLOP/s into memory written before, 206-219 into fresh memory, oneDNN 192-201 (`benchmarks/
- * speed.py conv`, docs/BENCHMARKS.md). */
+ * rows that a row of every plane of the call reads stay in the L2 cache (the rates against
+ * oneDNN's: `benchmarks/speed.py conv`, docs/BENCHMARKS.md). */
 #define CONV_NB 12
 #define CONV_FLAG_RELU 1
 #define CONV_FLAG_ADD 2
@@ -514,7 +512,7 @@ CIDER_EXPORT int cider_conv3(const float *const *in, int64_t D, int64_t H, int64
 }
 
 /* The U-Nets' stride-2 transposed convolutions (3x3x3, padding 1) of the inference path, added
- * into the skip tensor and rectified (network.DeconvBn3d.add_relu_into): out = relu(out +
+ * into the skip tensor and rectified (engine/streamed.py, deconv_add_relu): out = relu(out +
  * deconv(x) + bias) with CONV_FLAG_ADD | CONV_FLAG_RELU.  Output plane o of a dimension sums
  * input i = o / 2 through tap 1 where o is even, inputs (o - 1) / 2 and (o + 1) / 2 through taps
  * 2 and 0 where it is odd (the latter only inside the input); any output size up to twice the

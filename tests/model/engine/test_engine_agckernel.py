@@ -1,4 +1,4 @@
-"""The compiled AGC cost volume (cider_pipeline/model/_agckernel.c) against the torch paths.
+"""The compiled AGC cost volume (cider_pipeline/model/engine/_agckernel.c) against the torch paths.
 
 The kernel runs on the no-grad float32 CPU path of ``build_cost_volume``; it must give the
 volume of the plain autograd code (computed in float64 as the reference) to float32 rounding,
@@ -12,7 +12,8 @@ import math
 import pytest
 import torch
 
-from cider_pipeline.model import agckernel, build_cost_volume, cost_volume
+from cider_pipeline.model import build_cost_volume, cost_volume
+from cider_pipeline.model.engine import agckernel
 
 needs_kernel = pytest.mark.skipif(agckernel.LIB is None, reason="the AGC kernel is not built (no C compiler?)")
 

@@ -126,7 +126,7 @@ def main(argv=None) -> None:
     from speed import synthetic_input
 
     from cider_pipeline.model import CIDER, PRESETS
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
 
     W, H = (int(x) for x in args.size.split("x"))
     torch.manual_seed(0)

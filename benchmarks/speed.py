@@ -122,7 +122,7 @@ def child(args) -> dict:
 
     from cider_pipeline.depth import steady_malloc_for
     from cider_pipeline.model import CIDER, PRESETS, cost_volume, network
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
 
     cost_volume.PLANE_BLOCKS = not args.no_plane_blocks
     network.PLANE_HEADS = not args.no_plane_heads
@@ -294,7 +294,7 @@ def phases(args) -> dict:
 
     from cider_pipeline.depth import steady_malloc_for
     from cider_pipeline.model import CIDER, PRESETS, network
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
 
     network.PLANE_CONVS = not args.no_plane_convs
     w, h = (int(x) for x in args.size.split("x"))

@@ -369,7 +369,7 @@ def main(workspace_dir, conf: str = "default", *, checkpoint=None, iterations: i
     model = model.to(dev)
     teacher = None
     if c["calibration"]:
-        from .model.optimize import for_inference
+        from .model.engine.optimize import for_inference
 
         teacher = for_inference(copy.deepcopy(model).eval())
     opt = torch.optim.Adam(model.parameters(), lr=c["lr"])

@@ -200,7 +200,7 @@ def plan_network_tile(model, inp: NetworkInput, num_depths: int, max_memory: int
 
     Raises CiderError when even the smallest tile does not fit.
     """
-    from .model.tiling import plan_tile
+    from .model.engine.tiling import plan_tile
 
     budget = int(0.85 * available_memory()) if max_memory is None else max_memory
     _, N, _, Hp, Wp = inp.images.shape
@@ -221,7 +221,7 @@ STEADY_MALLOC_BYTES = 1 << 30
 def steady_malloc_for(config, h: int, w: int, num_depths: int, num_views: int) -> bool:
     """:func:`~cider_pipeline.utils.steady_malloc` for a forward on an (h, w) feature map that is
     estimated above :data:`STEADY_MALLOC_BYTES`; returns whether the threshold is fixed now."""
-    from .model.tiling import estimate_bytes
+    from .model.engine.tiling import estimate_bytes
     from .utils import steady_malloc
 
     if estimate_bytes(config, h, w, num_depths, num_views) < STEADY_MALLOC_BYTES:
@@ -230,11 +230,11 @@ def steady_malloc_for(config, h: int, w: int, num_depths: int, num_views: int) -
 
 
 def run_network(model, inp: NetworkInput, num_depths: int, device: torch.device, tile: int | None = None):
-    """Depth and confidence of the reference view; ``tile``: see :mod:`.model.tiling`."""
+    """Depth and confidence of the reference view; ``tile``: see :mod:`.model.engine.tiling`."""
     args = (inp.images.to(device), inp.K.to(device), inp.R.to(device), inp.t.to(device),
             inp.depth_min.to(device), inp.depth_max.to(device), num_depths)
     if tile is not None:
-        from .model.tiling import tiled_forward
+        from .model.engine.tiling import tiled_forward
         out = tiled_forward(model, *args, tile=tile)
     else:
         with torch.inference_mode():
@@ -352,7 +352,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
 
     ``max_memory`` (bytes or a string such as ``"8G"``; default: what the machine has free
     when each view starts, on the CPU) bounds the network's working memory: a view that would
-    need more runs in overlapping spatial tiles (:mod:`.model.tiling`; the same result up to
+    need more runs in overlapping spatial tiles (:mod:`.model.engine.tiling`; the same result up to
     float rounding).  It does not enter the view's settings fingerprint.
     """
     from tqdm import tqdm
@@ -386,7 +386,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     weights_source = None
     if method == "cider":
         from .adapt import adapted_weights_path
-        from .model.optimize import for_inference
+        from .model.engine.optimize import for_inference
 
         weights_source = "given" if checkpoint is not None else "packaged"
         if checkpoint is None and use_adapted and adapted_weights_path(root).exists():

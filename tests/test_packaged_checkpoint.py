@@ -14,7 +14,7 @@ MIN_WITHIN_2PCT = 0.5       # shipped weights: 61.7 %; random weights: 4.7 %
 def test_packaged_checkpoint_predicts_depth_on_a_new_synthetic_scene():
     model, meta = depth.load_network()
     assert not meta["random"]
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
 
     model = for_inference(model.eval())
     errs = []

@@ -170,7 +170,7 @@ def _cost_volume_lowmem(ref_feat, srcs, K_ref, R_ref, t_ref, K_src, R_src, t_src
     """The inference path of :func:`build_cost_volume` (no autograd).
 
     The output (B, G or C, D, H, W) is allocated once in channels-last-3D layout (what the
-    regularisation runs in, see :mod:`.optimize`) and filled ``depth_chunk`` planes at a
+    regularisation runs in, see :mod:`.engine.optimize`) and filled ``depth_chunk`` planes at a
     time; per chunk one warped source (C channels) and, for the variance, two running sums
     of the chunk are alive, so the working memory beyond the output is about one output's
     size (AGC) or 3/4 of it (variance, chunk D/4).  Where the compiled AGC kernel takes the

@@ -256,7 +256,7 @@ def test_streamed_path_with_folded_channels_last_weights_equals_the_plain_model(
     compiled skip sums, or with neither) against the unoptimised network with gradients on."""
     from cider_pipeline.model import network
     from cider_pipeline.model.engine import agckernel
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
     torch.manual_seed(0)
     model = _random_bn_stats(CIDER(PRESETS["cider"])).eval()
     fast = for_inference(model)
@@ -354,7 +354,7 @@ def test_residual_block_on_the_kernel_computes_each_plane_once_and_frees_the_chu
     as soon as layer 9 has passed them, and the result is the plain block's."""
     import weakref
     from cider_pipeline.model.engine import agckernel
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
     if agckernel.LIB is None or not agckernel.LIB.cider_conv_fast(16):
         pytest.skip("no fast convolution kernel here (not built, or no AVX-512)")
     torch.manual_seed(0)
@@ -390,7 +390,7 @@ def test_residual_block_on_the_kernel_computes_each_plane_once_and_frees_the_chu
 def test_regularisation_on_the_kernels_for_a_batch_of_two_equals_the_plain_path():
     """The compiled residual block and transposed convolutions (where the CPU has AVX-512) run
     batch item by batch item: a batch of two at odd sizes against the autograd modules."""
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
     torch.manual_seed(4)
     model = _random_bn_stats(CIDER(PRESETS["cider"]), seed=4).eval()
     reg = for_inference(model).regularization
@@ -491,7 +491,7 @@ def test_unet_streamed_adds_both_transposed_layers_slab_by_slab(exact_slabs, D, 
 
 def _folded_layer(cin, cout, relu, seed=0):
     from cider_pipeline.model.network import ConvBn3d
-    from cider_pipeline.model.optimize import fold_batchnorm
+    from cider_pipeline.model.engine.optimize import fold_batchnorm
     torch.manual_seed(seed)
     layer = torch.nn.Sequential(ConvBn3d(cin, cout, relu=relu))
     _random_bn_stats(layer, seed)
@@ -597,7 +597,7 @@ def test_transposed_convolution_through_onednn_equals_the_module(size):
 def test_fast_inference_path_at_odd_sizes_equals_the_plain_model(exact_slabs):
     """Odd feature sizes (11 x 9, so the U-Nets' transposed convolutions are cropped), an odd D
     and slabs that do not divide it: what `cider depth` runs against the autograd network."""
-    from cider_pipeline.model.optimize import for_inference
+    from cider_pipeline.model.engine.optimize import for_inference
     torch.manual_seed(3)
     model = _random_bn_stats(CIDER(PRESETS["cider"]), seed=3).eval()
     fast = for_inference(model)

@@ -105,7 +105,8 @@ def test_kernel_zero_padding_at_the_borders_and_behind_the_camera(monkeypatch, t
 @needs_kernel
 def test_network_forward_with_and_without_the_kernel(monkeypatch):
     """A whole CIDER forward (random weights, for inference) is the same to 1e-4."""
-    from cider_pipeline.model import CIDER, optimize
+    from cider_pipeline.model import CIDER
+    from cider_pipeline.model.engine import optimize
 
     torch.manual_seed(0)
     model = optimize.for_inference(CIDER().eval())

@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from cider_pipeline.model import CIDER, PRESETS
-from cider_pipeline.model.optimize import for_inference
-from cider_pipeline.model.tiling import estimate_bytes, plan_tile, tiled_forward
+from cider_pipeline.model.engine.optimize import for_inference
+from cider_pipeline.model.engine.tiling import estimate_bytes, plan_tile, tiled_forward
 
 
 def _model(preset):

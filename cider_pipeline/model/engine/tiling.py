@@ -8,7 +8,7 @@ context on each side that lies inside the map; only the core is kept.  Warping a
 exact (the reference intrinsics are shifted by the tile's origin), so the results differ from
 the untiled run only through the zero padding of the 3D convolutions at the tile's outer
 border, which the overlap keeps away from the kept core (measured in
-``tests/model/test_model_tiling.py`` and ``docs/BENCHMARKS.md``).
+``tests/model/engine/test_engine_tiling.py`` and ``docs/BENCHMARKS.md``).
 
 Memory model (:func:`estimate_bytes`): bytes per feature pixel per depth plane of the
 forward's working memory (cost volume, regularisation, probabilities), measured with
@@ -23,11 +23,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .config import FEATURE_CHANNELS
-from .cost_volume import build_cost_volume
-from .geometry import FEATURE_STRIDE, depth_hypotheses, feature_intrinsics
-from .network import normalize_images
-from .regression import confidence_from_prob, regress_depth
+from ..config import FEATURE_CHANNELS
+from ..cost_volume import build_cost_volume
+from ..geometry import FEATURE_STRIDE, depth_hypotheses, feature_intrinsics
+from ..network import normalize_images
+from ..regression import confidence_from_prob, regress_depth
 
 #: Working memory of the no-grad forward per feature pixel and depth plane, in bytes (float32,
 #: CPU, the streamed regularisation; measured as the peak RSS growth of ``benchmarks/speed.py

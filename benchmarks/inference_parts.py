@@ -1,4 +1,4 @@
-"""Where a CIDER forward's time goes, and what session 7's two inference rewrites save.
+"""Where a CIDER forward's time goes, and what the plane blocks and the plane-wise heads save.
 
     python benchmarks/inference_parts.py --size 800x576 --depths 192 --out bench/inference_parts.json
 
@@ -8,10 +8,10 @@ Four measurements in one process (random weights, ``for_inference`` applied, N v
   1/4 features) at ``--chunk`` planes, as one batch element against the planes in one block per
   thread (``cost_volume.plane_blocks``), with 1 thread and with all; fastest of 3.
 * ``head``: one output head (16 -> 1 channels, 3x3x3) on a channels-last-3D volume of D planes,
-  as the 3D convolution against ``network.head_by_planes``; warm, fastest of 3.
-* ``forward``: the whole forward, alternating ``--rounds`` times between the code without either
-  rewrite, with the plane blocks, and with both (the module flags ``PLANE_BLOCKS`` /
-  ``PLANE_HEADS``); fastest of each.
+  as the 3D convolution against ``ops.head_by_planes``; warm, fastest of 3.
+* ``forward``: the whole forward, alternating ``--rounds`` times between the engine without either
+  rewrite, with the plane blocks, and with both (``InferenceOptions(plane_blocks=...,
+  plane_heads=...)``); fastest of each.
 * ``profile``: ``torch.profiler`` of one forward of the current code: self CPU time of the
   convolutions, of ``grid_sampler_2d`` and of everything else.
 
@@ -44,7 +44,7 @@ def warp(w: int, h: int, planes: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from cider_pipeline.model.cost_volume import plane_blocks
+    from cider_pipeline.model.engine.volume import plane_blocks
 
     g = torch.Generator().manual_seed(0)
     src = torch.randn(1, 32, h, w, generator=g).contiguous(memory_format=torch.channels_last)
@@ -69,32 +69,33 @@ def warp(w: int, h: int, planes: int) -> dict:
 def head(w: int, h: int, D: int) -> dict:
     import torch
 
-    from cider_pipeline.model.network import head_by_planes
+    from cider_pipeline.model.engine import InferenceOptions
+    from cider_pipeline.model.engine.ops import head_by_planes
 
     conv = torch.nn.Conv3d(16, 1, 3, padding=1, bias=False).to(memory_format=torch.channels_last_3d)
     x = torch.randn(1, 16, D, h, w).contiguous(memory_format=torch.channels_last_3d)
     with torch.inference_mode():
         return {"volume": f"16x{D}x{h}x{w}", "conv3d_s": _best(lambda: conv(x)),
-                "by_planes_s": _best(lambda: head_by_planes(conv, x))}
+                "by_planes_s": _best(lambda: head_by_planes(conv, x, InferenceOptions()))}
 
 
 def forward(model, inp, D: int, rounds: int) -> dict:
+    """``model`` with the engine's plane blocks and plane-wise heads off and on (a copy of it for
+    inference with each setting)."""
     import torch
 
-    from cider_pipeline.model import cost_volume, network
+    from cider_pipeline.model.engine import InferenceOptions, for_inference
 
     cfgs = {"before": (False, False), "plane blocks": (True, False), "plane blocks + 2D heads": (True, True)}
+    variants = {name: for_inference(model, InferenceOptions(plane_blocks=blocks, plane_heads=heads))
+                for name, (blocks, heads) in cfgs.items()}
     times = {k: [] for k in cfgs}
-    try:
-        with torch.inference_mode():
-            for _ in range(rounds):
-                for name, (blocks, heads) in cfgs.items():
-                    cost_volume.PLANE_BLOCKS, network.PLANE_HEADS = blocks, heads
-                    t = time.perf_counter()
-                    model(*inp, D)
-                    times[name].append(time.perf_counter() - t)
-    finally:
-        cost_volume.PLANE_BLOCKS, network.PLANE_HEADS = True, True
+    with torch.inference_mode():
+        for _ in range(rounds):
+            for name, m in variants.items():
+                t = time.perf_counter()
+                m(*inp, D)
+                times[name].append(time.perf_counter() - t)
     return {k: {"best_s": min(v), "all_s": v} for k, v in times.items()}
 
 
@@ -126,7 +127,7 @@ def main(argv=None) -> None:
     from speed import synthetic_input
 
     from cider_pipeline.model import CIDER, PRESETS
-    from cider_pipeline.model.engine.optimize import for_inference
+    from cider_pipeline.model.engine import for_inference
 
     W, H = (int(x) for x in args.size.split("x"))
     torch.manual_seed(0)

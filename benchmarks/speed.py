@@ -15,7 +15,7 @@ model of the same size and D measured in the same invocation.  FLOPs are the net
 convolution's 2 x MACs for the layer shapes of a whole-volume forward (:func:`nominal_conv_flops`,
 on the meta device; the cost volume, softmax and regression are not counted, so the rate is a
 lower bound).  Work the streamed inference path does beyond that (halo planes of its depth
-slabs; session 9's figures counted them, see docs/BENCHMARKS.md) is not credited.  The
+slabs) is not credited.  The
 achieved rate is given as a share of a large float32 matrix product's rate measured in the same
 invocation with the same threads.  On a GPU, peak memory is ``torch.cuda.max_memory_allocated``.
 
@@ -66,8 +66,8 @@ def synthetic_input(width: int, height: int, num_views: int, seed: int = 0):
 
 def conv_flops(model, fn):
     """Run ``fn()`` with hooks counting 2 x multiply-adds of every conv module called; returns
-    (result, flops).  (The streamed inference path calls its layers' convolutions directly,
-    unseen by hooks: count with :func:`nominal_conv_flops`.)"""
+    (result, flops).  (The inference engine calls its layers' convolutions directly, unseen by
+    hooks: count with :func:`nominal_conv_flops`.)"""
     from torch import nn
 
     total = [0]
@@ -94,15 +94,14 @@ def conv_flops(model, fn):
 
 def nominal_conv_flops(model, B: int, N: int, H: int, W: int, D: int) -> int:
     """Conv FLOPs of one forward of the network as defined (2 x MACs): counted by :func:`conv_flops`
-    on a copy of ``model`` on the meta device (shapes only, no arithmetic), with the regularisation
-    run whole, layer by layer.  The streamed path recomputes a few halo planes per depth slab;
+    on a copy of ``model`` on the meta device (shapes only, no arithmetic), with the regularisation's
+    own forward run whole, layer by layer.  The streamed path recomputes a few halo planes per depth slab;
     that extra work is not the network's and is not counted here."""
     import copy
 
     import torch
 
     meta = copy.deepcopy(model).to("meta")
-    meta.regularization.depth_slab = 0
     fmt = torch.channels_last_3d if not meta.regularization.heads[-1].weight.is_contiguous() \
         else torch.contiguous_format
     G = meta.regularization.res.conv9[0].in_channels
@@ -111,7 +110,7 @@ def nominal_conv_flops(model, B: int, N: int, H: int, W: int, D: int) -> int:
         with torch.inference_mode():
             meta.feature(torch.empty(B * N, 3, H, W, device="meta"))
             cost = torch.empty(B, G, D, H // 4, W // 4, device="meta").contiguous(memory_format=fmt)
-            meta.regularization([cost], all_heads=False)
+            meta.regularization(cost, all_heads=False)
 
     return conv_flops(meta, fwd)[1]
 
@@ -121,20 +120,18 @@ def child(args) -> dict:
     import torch
 
     from cider_pipeline.depth import steady_malloc_for
-    from cider_pipeline.model import CIDER, PRESETS, cost_volume, network
-    from cider_pipeline.model.engine.optimize import for_inference
+    from cider_pipeline.model import CIDER, PRESETS
+    from cider_pipeline.model.engine import InferenceOptions, for_inference
 
-    cost_volume.PLANE_BLOCKS = not args.no_plane_blocks
-    network.PLANE_HEADS = not args.no_plane_heads
-    network.FUSED_OPS = not args.no_fused_ops
-    network.PLANE_CONVS = not args.no_plane_convs
+    options = InferenceOptions(depth_slab=args.depth_slab, plane_blocks=not args.no_plane_blocks,
+                               plane_heads=not args.no_plane_heads, fused_ops=not args.no_fused_ops,
+                               plane_convs=not args.no_plane_convs)
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     torch.manual_seed(0)
     model = CIDER(PRESETS[args.model])
-    model = for_inference(model.eval(), channels_last_3d=not args.no_channels_last).to(dev)
-    model.regularization.depth_slab = args.depth_slab
+    model = for_inference(model.eval(), options, channels_last_3d=not args.no_channels_last).to(dev)
     w, h = (int(x) for x in args.size.split("x"))
 
     def run(inp, D):
@@ -167,8 +164,8 @@ def child(args) -> dict:
            "base_rss": base_rss, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
            "conv_flops": nominal_conv_flops(model, 1, args.views, h, w, args.num_depths),
            "channels_last": not args.no_channels_last, "depth_slab": args.depth_slab,
-           "plane_blocks": not args.no_plane_blocks, "plane_heads": not args.no_plane_heads,
-           "fused_ops": network.FUSED_OPS, "plane_convs": network.PLANE_CONVS,
+           "plane_blocks": options.plane_blocks, "plane_heads": options.plane_heads,
+           "fused_ops": options.fused_ops, "plane_convs": options.plane_convs,
            "malloc_mmap_threshold": os.environ.get("MALLOC_MMAP_THRESHOLD_"), "steady_malloc": steady,
            "thp_mem_alloc": os.environ.get("THP_MEM_ALLOC_ENABLE")}
     res["forward_rss"] = res["peak_rss"] - base_rss
@@ -203,13 +200,12 @@ def matmul_rate(n: int = 4096, device: str = "cpu", threads: int = 0, repeats: i
 #: the on / off switches of `speed.py inference` that each child takes as given: flag -> help
 CHILD_SWITCHES = {
     "--no-channels-last": "keep the regularisation's weights and activations in the contiguous layout",
-    "--no-plane-blocks": "warp each view's planes as one batch element (grid_sample on one thread), as before "
-                         "session 7",
-    "--no-plane-heads": "run the output heads as 3D convolutions, as before session 7",
+    "--no-plane-blocks": "warp each view's planes as one batch element (grid_sample on one thread)",
+    "--no-plane-heads": "run the output heads as 3D convolutions",
     "--no-fused-ops": "run the streamed path's convolutions as torch modules, the ReLUs and sums as passes of "
-                      "their own, as before session 10",
+                      "their own",
     "--no-plane-convs": "run the residual block's convolutions and the U-Nets' transposed ones in oneDNN (as "
-                        "--no-fused-ops says), not on the compiled AVX-512 kernel, as before session 11",
+                        "--no-fused-ops says), not on the compiled AVX-512 kernel",
     "--no-steady-malloc": "leave glibc's mmap threshold to glibc even for large forwards (cider depth fixes it "
                           "at 8 MiB above depth.STEADY_MALLOC_BYTES; the peak then varies from run to run)",
 }
@@ -287,40 +283,46 @@ def print_inference(res: dict) -> None:
 
 
 def phases(args) -> dict:
-    """Where one CIDER forward's time goes, in this process: the stages' wall times (methods of the
-    model wrapped with timers), ``--repeats`` forwards after a warm-up, with or without the
-    compiled plane convolutions (``--no-plane-convs``)."""
+    """Where one CIDER forward's time goes, in this process: the stages' wall times (the feature
+    net's forward and the inference engine's stages wrapped with timers), ``--repeats`` forwards
+    after a warm-up, with or without the compiled plane convolutions (``--no-plane-convs``)."""
     import torch
 
     from cider_pipeline.depth import steady_malloc_for
-    from cider_pipeline.model import CIDER, PRESETS, network
-    from cider_pipeline.model.engine.optimize import for_inference
+    from cider_pipeline.model import CIDER, PRESETS
+    from cider_pipeline.model.engine import InferenceOptions, for_inference, inference, ops, streamed
 
-    network.PLANE_CONVS = not args.no_plane_convs
+    options = InferenceOptions(plane_convs=not args.no_plane_convs)
     w, h = (int(x) for x in args.size.split("x"))
     torch.manual_seed(0)
-    model = for_inference(CIDER(PRESETS["cider"]).eval())
+    model = for_inference(CIDER(PRESETS["cider"]).eval(), options)
     steady_malloc_for(model.config, h // 4, w // 4, args.num_depths, args.views)
     reg = model.regularization
     spent: dict = {}
 
     def timed(obj, name, key):
+        """``obj.name`` timed into ``spent[key]``; ``key`` may be a function of the call's first
+        argument (the layer) that gives the key, or None for a call not timed."""
         f = getattr(obj, name)
 
         def g(*a, **k):
+            which = key(a[0]) if callable(key) else key
             t0 = time.perf_counter()
             out = f(*a, **k)
-            spent[key] = spent.get(key, 0.0) + time.perf_counter() - t0
+            if which is not None:
+                spent[which] = spent.get(which, 0.0) + time.perf_counter() - t0
             return out
         setattr(obj, name, g)
 
+    unet_number = {id(u): i + 1 for i, u in enumerate(reg.unets)}
+    full_resolution = {id(u.conv6): i + 1 for i, u in enumerate(reg.unets)}
     timed(model.feature, "forward", "features")
-    timed(model, "cost_volume", "features + cost volume")
-    timed(reg.res, "streamed", "residual block")
-    for i, u in enumerate(reg.unets):
-        timed(u, "streamed", f"U-Net {i + 1}")
-        timed(u.conv6, "add_relu_into", f"U-Net {i + 1} full-resolution transposed layer")
-    timed(network, "head_by_planes", "heads")
+    timed(inference, "cost_volume", "features + cost volume")
+    timed(streamed, "residual_block", "residual block")
+    timed(streamed, "unet", lambda u: f"U-Net {unet_number[id(u)]}")
+    timed(streamed, "deconv_add_relu", lambda layer: f"U-Net {full_resolution[id(layer)]} full-resolution "
+          "transposed layer" if id(layer) in full_resolution else None)
+    timed(ops, "head_by_planes", "heads")
     inp = synthetic_input(w, h, args.views)
     runs = []
     with torch.inference_mode():
@@ -333,19 +335,18 @@ def phases(args) -> dict:
     for r in runs:
         print(" | ".join(f"{k} {v:.2f} s" for k, v in r.items()))
     return {"size": args.size, "num_depths": args.num_depths, "views": args.views,
-            "plane_convs": network.PLANE_CONVS, "threads": torch.get_num_threads(), "runs": runs}
+            "plane_convs": options.plane_convs, "threads": torch.get_num_threads(), "runs": runs}
 
 
 def conv_layer(args) -> dict:
     """One residual-block convolution (3x3x3, ``--cin`` to ``--cout`` channels, ReLU) over
     ``--planes`` planes of the 1/4 feature size of ``--size``: the compiled kernel
     (``agckernel.conv_planes``, AVX-512 only) against oneDNN's fused operator
-    (``network._conv``), each into a fresh output tensor and into one written before; the fastest
+    (``ops.conv``), each into a fresh output tensor and into one written before; the fastest
     of ``--repeats``, alternating, in this process."""
     import torch
 
-    from cider_pipeline.model import network
-    from cider_pipeline.model.engine import agckernel
+    from cider_pipeline.model.engine import InferenceOptions, agckernel, ops
 
     w, h = (int(x) // 4 for x in args.size.split("x"))
     x = torch.randn(1, args.cin, args.planes, h, w).contiguous(memory_format=torch.channels_last_3d)
@@ -363,7 +364,7 @@ def conv_layer(args) -> dict:
                               weights, 0, args.planes, relu=True)
 
     cases = {"kernel, fresh output": kernel, "kernel, output written before": lambda: kernel(reused),
-             "oneDNN, fresh output": lambda: network._conv(layer, x)}
+             "oneDNN, fresh output": lambda: ops.conv(layer, x, InferenceOptions())}
     best = {k: float("inf") for k in cases}
     with torch.inference_mode():
         for fn in cases.values():

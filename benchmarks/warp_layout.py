@@ -1,4 +1,5 @@
-"""Cost-volume build time with the warp sampling plain (NCHW) or channels-last source features.
+"""Cost-volume build time (the inference path's) with the warp sampling plain (NCHW) or
+channels-last source features.
 
     python benchmarks/warp_layout.py [--size 1600x1200] [--depths 192] [--views 5] [--out bench/warp_layout.json]
 
@@ -15,8 +16,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cider_pipeline.model import geometry  # noqa: E402
-from cider_pipeline.model.cost_volume import build_cost_volume  # noqa: E402
+from cider_pipeline.model.engine import InferenceOptions  # noqa: E402
+from cider_pipeline.model.engine.volume import cost_volume  # noqa: E402
 from cider_pipeline.model.geometry import FEATURE_STRIDE, depth_hypotheses  # noqa: E402
 
 
@@ -45,11 +46,11 @@ def main(argv=None):
     with torch.inference_mode():
         for _ in range(2):
             for layout in ("nchw", "channels_last"):
-                geometry.CHANNELS_LAST_SAMPLING = layout == "channels_last"
+                options = InferenceOptions(channels_last_sampling=layout == "channels_last")
                 for sim in ("agc", "variance"):
                     t0 = time.perf_counter()
-                    v = build_cost_volume(ref, srcs, K, R, torch.zeros(1, 3), K[:, None].expand(1, S, 3, 3),
-                                          R[:, None].expand(1, S, 3, 3), t_src, depths, similarity=sim)
+                    v = cost_volume(ref, srcs, K, R, torch.zeros(1, 3), K[:, None].expand(1, S, 3, 3),
+                                    R[:, None].expand(1, S, 3, 3), t_src, depths, similarity=sim, options=options)
                     times.setdefault(f"{sim}/{layout}", []).append(time.perf_counter() - t0)
                     del v
     res = {"size": a.size, "depths": a.depths, "views": a.views, "threads": a.threads,

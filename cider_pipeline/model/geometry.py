@@ -154,12 +154,6 @@ def feature_intrinsics(K: Tensor) -> Tensor:
     return Kf
 
 
-#: Sample CPU feature maps in channels-last layout: the same values, about 2 x faster (ATen's CPU
-#: bilinear sampler then reads each corner's C channels from one run of memory instead of C planes;
-#: ``tests/model/test_model_geometry.py``, docs/BENCHMARKS.md).
-CHANNELS_LAST_SAMPLING = True
-
-
 def source_rays(K_ref: Tensor, R_ref: Tensor, t_ref: Tensor, K_src: Tensor, R_src: Tensor, t_src: Tensor,
                 H: int, W: int) -> tuple[Tensor, Tensor]:
     """The reference pixels' rays in a source camera: ``ray`` (B, 3, H W) and ``trans`` (B, 3)
@@ -180,7 +174,8 @@ def source_rays(K_ref: Tensor, R_ref: Tensor, t_ref: Tensor, K_src: Tensor, R_sr
 
 def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tensor,
                     K_src: Tensor, R_src: Tensor, t_src: Tensor, depths: Tensor,
-                    out_hw: Optional[tuple[int, int]] = None, return_mask: bool = False):
+                    out_hw: Optional[tuple[int, int]] = None, return_mask: bool = False,
+                    channels_last: bool = True):
     """Warp source features onto fronto-parallel planes of the reference camera.
 
     For each reference pixel ``(u, v) = (c + 0.5, r + 0.5)`` and depth
@@ -204,6 +199,10 @@ def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tenso
             defaults to the source size (Hs, Ws); with (B, D, H, W) depths it
             is taken from ``depths`` (and must agree if given).
         return_mask: also return a validity mask.
+        channels_last: sample a CPU feature map in channels-last layout: the same
+            values, faster (ATen's CPU bilinear sampler then reads each corner's C
+            channels from one run of memory instead of C planes;
+            ``tests/model/test_model_geometry.py``, docs/BENCHMARKS.md).
 
     Returns:
         ``warped`` (B, C, D, H, W), or ``(warped, mask)`` if ``return_mask``
@@ -258,7 +257,7 @@ def homography_warp(src_feat: Tensor, K_ref: Tensor, R_ref: Tensor, t_ref: Tenso
     u_c = torch.where(in_front, u_s.clamp(-2.0, Ws + 2.0), outside)
     v_c = torch.where(in_front, v_s.clamp(-2.0, Hs + 2.0), outside)
     grid = torch.stack((2.0 * u_c / Ws - 1.0, 2.0 * v_c / Hs - 1.0), dim=-1)  # (B, D, HW, 2)
-    if CHANNELS_LAST_SAMPLING and src_feat.device.type == "cpu":
+    if channels_last and src_feat.device.type == "cpu":
         src_feat = src_feat.contiguous(memory_format=torch.channels_last)
     warped = F.grid_sample(src_feat, grid.view(B, D * H, W, 2), mode="bilinear",
                            padding_mode="zeros", align_corners=False)

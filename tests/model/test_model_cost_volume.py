@@ -1,4 +1,5 @@
-"""Cost volume metrics against naive reference implementations."""
+"""Cost volume metrics against naive reference implementations (the autograd path; the inference
+path against it: tests/model/engine/test_engine_volume.py)."""
 
 import math
 
@@ -84,68 +85,3 @@ def test_variance_equals_torch_var_over_views(S):
 def test_unknown_similarity_raises():
     with pytest.raises(ValueError):
         build_cost_volume(*_setup(S=1), similarity="ncc")
-
-
-@pytest.mark.parametrize("similarity", ["agc", "variance"])
-@pytest.mark.parametrize("chunk", [None, 1, 2, 5])
-def test_inference_path_equals_autograd_path(similarity, chunk):
-    """The no-grad path (depth chunks, in place, channels-last output) equals the plain one.
-
-    Tolerance: 1e-12 (float64), i.e. equal up to rounding order.
-    """
-    args = list(_setup(S=3))
-    with torch.no_grad():
-        fast = build_cost_volume(*args, similarity=similarity, depth_chunk=chunk)
-    src = args[1].clone().requires_grad_(True)
-    plain = build_cost_volume(args[0], src, *args[2:], similarity=similarity)
-    assert plain.requires_grad
-    assert fast.is_contiguous(memory_format=torch.channels_last_3d)
-    torch.testing.assert_close(fast, plain.detach(), rtol=1e-12, atol=1e-12)
-
-
-@pytest.mark.parametrize("similarity", ["agc", "variance"])
-@pytest.mark.parametrize("B,D,chunk,threads", [(1, 12, None, 4), (1, 7, 7, 4), (2, 9, 6, 4), (1, 8, 3, 2)])
-def test_plane_blocks_give_the_same_volume(monkeypatch, similarity, B, D, chunk, threads):
-    """Warping a chunk's planes in blocks as a batch (grid_sample's threads) changes no value.
-
-    Bit-identical: the same samples, products and sums; the blocks are put back in plane order.
-    Cases: blocks of a chunk (12 planes, chunk 3 -> 3 blocks of 1), a prime chunk (one block),
-    a batch of two (2 threads each: blocks of 3), and a remainder chunk (3, 3, 2 planes).
-    """
-    from cider_pipeline.model import cost_volume
-
-    args = list(_setup(B=B, S=2, D=D))
-    old = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            monkeypatch.setattr(cost_volume, "PLANE_BLOCKS", True)
-            split = build_cost_volume(*args, similarity=similarity, depth_chunk=chunk)
-            chunks = build_cost_volume(*args, similarity=similarity, depth_chunk=chunk, as_chunks=True)
-            monkeypatch.setattr(cost_volume, "PLANE_BLOCKS", False)
-            plain = build_cost_volume(*args, similarity=similarity, depth_chunk=chunk)
-    finally:
-        torch.set_num_threads(old)
-    assert split.is_contiguous(memory_format=torch.channels_last_3d)
-    assert torch.equal(split, plain)
-    assert torch.equal(torch.cat(chunks, dim=2), plain)
-
-
-def test_plane_blocks_divide_the_planes_and_use_the_threads(monkeypatch):
-    from cider_pipeline.model import cost_volume
-
-    cpu = torch.device("cpu")
-    old = torch.get_num_threads()
-    try:
-        torch.set_num_threads(4)
-        assert cost_volume.plane_blocks(48, 1, cpu) == 4
-        assert cost_volume.plane_blocks(6, 1, cpu) == 3       # 4 does not divide 6
-        assert cost_volume.plane_blocks(7, 1, cpu) == 1       # prime: one block
-        assert cost_volume.plane_blocks(48, 2, cpu) == 2      # two threads per batch element
-        assert cost_volume.plane_blocks(48, 4, cpu) == 1
-        assert cost_volume.plane_blocks(2, 1, cpu) == 2
-        assert cost_volume.plane_blocks(48, 1, torch.device("meta")) == 1   # not the CPU: no blocks
-        monkeypatch.setattr(cost_volume, "PLANE_BLOCKS", False)
-        assert cost_volume.plane_blocks(48, 1, cpu) == 1
-    finally:
-        torch.set_num_threads(old)

@@ -254,19 +254,18 @@ def test_warp_gradcheck_float64():
     assert gd.abs().sum() > 0
 
 
-def test_channels_last_sampling_gives_the_same_values_and_gradients(monkeypatch):
+def test_channels_last_sampling_gives_the_same_values_and_gradients():
     """The CPU warp samples a channels-last copy of the features (faster): equal, to the bit, to
     sampling the plain layout, and so are the gradients."""
-    from cider_pipeline.model import geometry
     K_ref, R_ref, t_ref, K_src, R_src, t_src = _cams()
     cams = t64(K_ref, R_ref, t_ref, K_src, R_src, t_src, dtype=torch.float32)
     feat = torch.randn(2, 32, HS, WS, generator=torch.Generator().manual_seed(0))
     depths = torch.tensor([[1.0, 2.5, 7.0], [1.5, 3.0, 6.0]])
     results = {}
     for flag in (False, True):
-        monkeypatch.setattr(geometry, "CHANNELS_LAST_SAMPLING", flag)
         f = feat.clone().requires_grad_()
-        out = homography_warp(f, *[c.expand(2, *c.shape[1:]) for c in cams], depths, out_hw=(H, W))
+        out = homography_warp(f, *[c.expand(2, *c.shape[1:]) for c in cams], depths, out_hw=(H, W),
+                              channels_last=flag)
         out.pow(2).sum().backward()
         results[flag] = (out.detach(), f.grad)
     torch.testing.assert_close(results[True][0], results[False][0], rtol=0, atol=0)

@@ -7,13 +7,19 @@ PyTorch's channels-last-3D layout, which oneDNN's CPU 3D convolutions run faster
 3D) into that convolution's weights and bias, so inference runs one kernel instead of two
 and reads the activations once less.  It needs eval-mode statistics, so it returns a new
 model in eval mode and leaves the original as it was.
+
+``for_inference`` is both, with the engine's options stored on the copy: the network as
+``cider depth`` runs it.
 """
 from __future__ import annotations
 
 import copy
+from typing import Optional
 
 import torch
 from torch import nn
+
+from .options import InferenceOptions
 
 _CONVS = (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d)
 _BNS = (nn.BatchNorm2d, nn.BatchNorm3d)
@@ -59,7 +65,12 @@ def channels_last(model: nn.Module) -> nn.Module:
     return model
 
 
-def for_inference(model: nn.Module, channels_last_3d: bool = True) -> nn.Module:
-    """The network as ``cider depth`` runs it: eval mode, BatchNorm folded, channels-last 3D."""
+def for_inference(model: nn.Module, options: Optional[InferenceOptions] = None,
+                  channels_last_3d: bool = True) -> nn.Module:
+    """The network as ``cider depth`` runs it: a copy in eval mode, BatchNorm folded, channels-last
+    3D, whose forwards without gradients run the inference engine with ``options`` (None: the
+    model's own :attr:`~..network.CIDER.inference_options`)."""
     m = fold_batchnorm(model)
+    if options is not None:
+        m.inference_options = options
     return channels_last(m) if channels_last_3d else m

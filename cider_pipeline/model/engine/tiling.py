@@ -24,16 +24,16 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..config import FEATURE_CHANNELS
-from ..cost_volume import build_cost_volume
 from ..geometry import FEATURE_STRIDE, depth_hypotheses, feature_intrinsics
-from ..network import normalize_images
 from ..regression import confidence_from_prob, regress_depth
+from .inference import regularize
+from .options import InferenceOptions
+from .volume import cost_volume
 
 #: Working memory of the no-grad forward per feature pixel and depth plane, in bytes (float32,
-#: CPU, the streamed regularisation; measured as the peak RSS growth of ``benchmarks/speed.py
-#: inference`` divided by h * w * D: 98 (AGC models) and 216 (variance) at 1600x1200, D = 192,
-#: up to 163 for AGC at 640x480, D = 96, feature net included; see docs/BENCHMARKS.md).
-#: Keys: the config's similarity.
+#: CPU, the streamed regularisation): above the peak RSS growth of ``benchmarks/speed.py
+#: inference`` divided by h * w * D, feature net included, at the sizes docs/BENCHMARKS.md
+#: reports.  Keys: the config's similarity.
 BYTES_PER_VOXEL = {"agc": 160, "variance": 300}
 #: Feature net working memory per feature pixel and view when all views run as one batch.
 FEATURE_NET_BYTES = 1536   # two 8-channel full-resolution layers (16 image pixels each) + the input
@@ -93,14 +93,17 @@ def _tiles(n: int, core: int, overlap: int):
 
 @torch.inference_mode()
 def tiled_forward(model, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_min, depth_max,
-                  num_depths: int, tile: int, overlap: int = DEFAULT_OVERLAP) -> dict:
+                  num_depths: int, tile: int, overlap: int = DEFAULT_OVERLAP,
+                  options: Optional[InferenceOptions] = None) -> dict:
     """``model``'s eval-mode depth and confidence (B, h, w), computed in tiles.
 
     ``tile``: core size in feature pixels (a multiple of 4); ``overlap``: context kept around
-    each core (a multiple of 4 is best).  Arguments otherwise as :meth:`CIDER.forward`.
+    each core (a multiple of 4 is best); ``options``: the engine's (None: the model's
+    :attr:`~..network.CIDER.inference_options`).  Arguments otherwise as :meth:`CIDER.forward`.
     """
     if tile % FEATURE_STRIDE:
         raise ValueError(f"tile must be a multiple of {FEATURE_STRIDE}, got {tile}")
+    options = model.inference_options if options is None else options
     cfg = model.config
     p = next(model.parameters())
     dtype, device = p.dtype, p.device
@@ -108,8 +111,7 @@ def tiled_forward(model, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_
     D = int(num_depths)
     feats = []
     for i in range(N):  # one view at a time: the feature net's full-resolution layers are large
-        x = normalize_images(images[:, i].to(device=device, dtype=dtype))
-        feats.append(model.feature(x))
+        feats.append(model.features(images[:, i:i + 1], channels_last=True)[:, 0])
     h, w = feats[0].shape[-2:]
     Kf = feature_intrinsics(K.to(device=device, dtype=dtype))
     R = R.to(device=device, dtype=dtype)
@@ -126,9 +128,9 @@ def tiled_forward(model, images: Tensor, K: Tensor, R: Tensor, t: Tensor, depth_
             Kt[:, 0, 2] -= x0 * Kt[:, 2, 2]
             Kt[:, 1, 2] -= y0 * Kt[:, 2, 2]
             ref = feats[0][:, :, y0:y1, x0:x1]
-            cost = [build_cost_volume(ref, srcs, Kt, R[:, 0], t[:, 0], Kf[:, 1:], R[:, 1:], t[:, 1:],
-                                      depth_values, similarity=cfg.similarity, groups=cfg.groups)]
-            logits = model.regularization(cost, all_heads=False)[-1]   # empties the list
+            cost = [cost_volume(ref, srcs, Kt, R[:, 0], t[:, 0], Kf[:, 1:], R[:, 1:], t[:, 1:],
+                                depth_values, similarity=cfg.similarity, groups=cfg.groups, options=options)]
+            logits = regularize(model.regularization, cost, False, options)[-1]   # empties the list
             prob = F.softmax(logits, dim=1)
             del logits
             d, k = regress_depth(prob, dmin, dmax, inverse=cfg.inverse)

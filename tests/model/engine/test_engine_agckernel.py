@@ -1,7 +1,8 @@
 """The compiled AGC cost volume (cider_pipeline/model/engine/_agckernel.c) against the torch paths.
 
-The kernel runs on the no-grad float32 CPU path of ``build_cost_volume``; it must give the
-volume of the plain autograd code (computed in float64 as the reference) to float32 rounding,
+The kernel runs on the inference path's float32 CPU cost volume (``engine.volume.cost_volume``);
+it must give the volume of the plain autograd code (``build_cost_volume``, computed in float64 as
+the reference) to float32 rounding,
 as the torch inference path does.  Stated tolerance: 2e-5 absolute on values of order 1 (the
 two float32 paths differ in how they round the sample coordinates: grid_sample's normalised
 grid against the pixel index directly).
@@ -12,8 +13,9 @@ import math
 import pytest
 import torch
 
-from cider_pipeline.model import build_cost_volume, cost_volume
+from cider_pipeline.model import build_cost_volume
 from cider_pipeline.model.engine import agckernel
+from cider_pipeline.model.engine.volume import cost_volume
 
 needs_kernel = pytest.mark.skipif(agckernel.LIB is None, reason="the AGC kernel is not built (no C compiler?)")
 
@@ -48,9 +50,9 @@ def volumes(monkeypatch, args, groups=8, **kw):
     a32 = [x.float() for x in args]
     with torch.no_grad():
         assert agckernel.usable(a32[0], list(a32[1].unbind(1)), a32[-1], groups)
-        kernel = build_cost_volume(*a32, similarity="agc", groups=groups, **kw)
+        kernel = cost_volume(*a32, similarity="agc", groups=groups, **kw)
         monkeypatch.setattr(agckernel, "LIB", None)
-        torch_path = build_cost_volume(*a32, similarity="agc", groups=groups, **kw)
+        torch_path = cost_volume(*a32, similarity="agc", groups=groups, **kw)
     return truth, kernel, torch_path
 
 
@@ -106,10 +108,10 @@ def test_kernel_zero_padding_at_the_borders_and_behind_the_camera(monkeypatch, t
 def test_network_forward_with_and_without_the_kernel(monkeypatch):
     """A whole CIDER forward (random weights, for inference) is the same to 1e-4."""
     from cider_pipeline.model import CIDER
-    from cider_pipeline.model.engine import optimize
+    from cider_pipeline.model.engine import for_inference
 
     torch.manual_seed(0)
-    model = optimize.for_inference(CIDER().eval())
+    model = for_inference(CIDER().eval())
     B, N, H, W = 1, 3, 64, 80
     images = torch.rand(B, N, 3, H, W)
     K = torch.tensor([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]]).expand(B, N, 3, 3).contiguous()
@@ -131,9 +133,9 @@ def test_avx2_and_baseline_versions_give_the_same_bits():
     try:
         with torch.no_grad():
             agckernel.set_isa(False)
-            base = cat(build_cost_volume(*args, similarity="agc", groups=8))
+            base = cat(cost_volume(*args, similarity="agc", groups=8))
             had_avx2 = agckernel.set_isa(True)
-            best = cat(build_cost_volume(*args, similarity="agc", groups=8))
+            best = cat(cost_volume(*args, similarity="agc", groups=8))
     finally:
         agckernel.set_isa(True)
     assert torch.equal(base, best)

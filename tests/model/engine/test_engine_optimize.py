@@ -2,7 +2,7 @@
 import torch
 
 from cider_pipeline.model import CIDER, PRESETS
-from cider_pipeline.model.engine.optimize import fold_batchnorm, for_inference
+from cider_pipeline.model.engine import fold_batchnorm, for_inference
 
 
 def _randomise_bn(model):

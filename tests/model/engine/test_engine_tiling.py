@@ -3,8 +3,7 @@ import pytest
 import torch
 
 from cider_pipeline.model import CIDER, PRESETS
-from cider_pipeline.model.engine.optimize import for_inference
-from cider_pipeline.model.engine.tiling import estimate_bytes, plan_tile, tiled_forward
+from cider_pipeline.model.engine import estimate_bytes, for_inference, plan_tile, tiled_forward
 
 
 def _model(preset):

@@ -149,8 +149,19 @@ def test_invalid_config_in_file(tmp_path):
     _assert_one_line_naming(err, path)
 
 
-def test_checkpoint_error_is_a_value_error():
-    assert issubclass(CheckpointError, ValueError)
+def test_checkpoint_error_is_a_value_error(tmp_path):
+    """A bad checkpoint is refused with a CheckpointError that code handling bad input as a
+    ValueError catches too (one line naming the file)."""
+    for path, content in ((tmp_path / "missing.pt", None), (tmp_path / "junk.pt", b"not a checkpoint")):
+        if content is not None:
+            path.write_bytes(content)
+        try:
+            load_checkpoint(path)
+        except ValueError as e:         # caught as the ValueError it is
+            assert type(e) is CheckpointError
+            assert str(path) in str(e) and "\n" not in str(e)
+        else:
+            pytest.fail(f"{path.name}: no error")
 
 
 def test_every_torch_load_passes_weights_only_true():

@@ -1,4 +1,5 @@
-"""Tiled inference equals the untiled forward; the tile planner respects its budget."""
+"""Tiled inference equals the untiled forward where the overlap covers the receptive field; the
+tile planner respects its budget."""
 import pytest
 import torch
 
@@ -48,13 +49,21 @@ def test_tiled_equals_untiled(preset, tile, overlap):
 
 
 def test_small_overlap_differs_only_near_tile_borders():
-    """Without enough overlap the tiles see zero padding: results change (the test is not vacuous)."""
+    """Without overlap a tile's volume has zero padding at its inner border: the maps change near
+    that border, and only there.  Farther from it than the cascade regularisation's receptive
+    field (+-28 feature pixels) a pixel sees just what the untiled run sees, so its depth and
+    confidence are the untiled ones."""
     model = _model("cider")
-    inp = _input()
+    inp = _input()                                   # a 40 x 56 feature map
     with torch.inference_mode():
         ref = model(*inp, 24)
-    got = tiled_forward(model, *inp, 24, tile=16, overlap=0)
-    assert not torch.allclose(got["depth"], ref["depth"], rtol=1e-4, atol=1e-5)
+    got = tiled_forward(model, *inp, 24, tile=48, overlap=0)   # two tiles: columns [0, 48) and [48, 56)
+    assert ref["depth"].std() > 0.2                  # not a constant map
+    far = slice(0, 48 - 28)                          # the columns beyond the receptive field of column 48
+    for key in ("depth", "confidence"):
+        torch.testing.assert_close(got[key][..., far], ref[key][..., far], rtol=1e-4, atol=1e-5)
+    near = slice(44, 52)                             # four columns on either side of the border
+    assert (got["depth"][..., near] - ref["depth"][..., near]).abs().amax() > 0.1
 
 
 def test_plan_tile():

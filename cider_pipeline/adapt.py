@@ -57,7 +57,7 @@ from .device import pick_device
 from .io import mvsnet
 from .model.checkpoint import save_checkpoint
 from .model.ema import update_ema
-from .model.optimize import for_inference
+from .model.engine.optimize import for_inference
 from .stage import Stage, resolve_preset, running
 from .train.realdata import (DEFAULTS, AdaptData, forward_crop, freeze_batchnorm, loss_weights,
                              self_supervised_loss, split_views, validate)

@@ -11,7 +11,7 @@ EXAMPLE := examples/templeSparseRing/images
 # libusb-1.0 is the system library open3d needs; torch 2.13.0 is the CPU build (a bare
 # `torch` requirement would pull a multi-GB CUDA build).  setup.py builds the optional compiled
 # kernels (with the C compiler where there is one; numpy / torch code runs otherwise).
-$(VENV)/.installed: pyproject.toml setup.py cider_pipeline/_fusekernel.c cider_pipeline/model/_agckernel.c
+$(VENV)/.installed: pyproject.toml setup.py cider_pipeline/fuse/_fusekernel.c cider_pipeline/model/_agckernel.c
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
 	  echo "installing the system library libusb-1.0 (needed by open3d)"; \
 	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; fi

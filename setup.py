@@ -1,6 +1,6 @@
 """Builds the optional compiled kernels; everything else is in pyproject.toml.
 
-- ``cider_pipeline/_fusekernel.c``: fusion's per-pixel work (cider_pipeline/fusekernel.py);
+- ``cider_pipeline/fuse/_fusekernel.c``: fusion's per-pixel work (cider_pipeline/fuse/kernel.py);
 - ``cider_pipeline/model/_agckernel.c``: the AGC cost volume of CPU inference
   (cider_pipeline/model/agckernel.py).
 
@@ -16,5 +16,5 @@ from setuptools import Extension, setup
 # -fno-math-errno and -fno-trapping-math change no value (they let the loops be vectorised)
 flags = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 setup(ext_modules=[Extension(name, [source], extra_compile_args=flags, optional=True) for name, source in (
-    ("cider_pipeline._fusekernel", "cider_pipeline/_fusekernel.c"),
+    ("cider_pipeline.fuse._fusekernel", "cider_pipeline/fuse/_fusekernel.c"),
     ("cider_pipeline.model._agckernel", "cider_pipeline/model/_agckernel.c"))])

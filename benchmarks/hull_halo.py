@@ -9,7 +9,7 @@ For a DTU workspace with depth maps (e.g. bench/quality/dtu_scan37/cider from be
    a texture filter (local grey-level std at the depth map's resolution) and a depth-edge filter (the
    relative depth range in a window);
 3. fusion with the object masks (`cider fuse --masks`): the old nearest-neighbour downsampling of the
-   masks against :func:`cider_pipeline.fuse.read_mask` (a depth pixel only when its whole footprint is object);
+   masks against :func:`cider_pipeline.raster.read_mask` (a depth pixel only when its whole footprint is object);
 4. with ``--reference`` (the sparse reference of benchmarks/quality.py, SfM points triangulated with the GT
    cameras): the same test on those points that lie on the object (inside the masks in most views), the
    ceiling that accurate points reach against these masks.
@@ -31,6 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from cider_pipeline import fuse  # noqa: E402
+from cider_pipeline import raster  # noqa: E402
 from cider_pipeline import workspace as ws  # noqa: E402
 from cider_pipeline.evaluate import hull_counts  # noqa: E402
 from cider_pipeline.geometry import camera_from_mvsnet  # noqa: E402
@@ -74,11 +75,11 @@ def main(argv=None):
         depths.append(d)
         confs.append(c)
         cams.append(cam)
-        cols.append(fuse.colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
+        cols.append(raster.colors_at_depth_resolution(read_image(v.image_path), v.camera, cam))
         srcs.append([pos[s] for s, _ in v.sources if s in pos][:fuse.confs["default"]["num_sources"]])
         m = masks[int(Path(v.name).stem)].astype(np.uint8)
         mask_near.append(cv2.resize(m, (d.shape[1], d.shape[0]), interpolation=cv2.INTER_NEAREST) > 0)
-        mask_whole.append(fuse.read_mask(DTU / "mask" / f"{int(Path(v.name).stem):03d}.png", v.camera, cam))
+        mask_whole.append(raster.read_mask(DTU / "mask" / f"{int(Path(v.name).stem):03d}.png", v.camera, cam))
 
     def fused(masks_=None):
         return fuse.fuse_views(depths, confs, cams, cols, srcs, masks=masks_).points
@@ -106,7 +107,7 @@ def main(argv=None):
         rows.append({"filter": f"depth range < {t} ({win}x{win})", "dilate_px": 0, "points": len(P),
                      **hull(P, gt, masks)})
     for label, ml in (("fused with the masks, nearest downsampling", mask_near),
-                      ("fused with the masks, whole footprint (fuse.read_mask)", mask_whole)):
+                      ("fused with the masks, whole footprint (raster.read_mask)", mask_whole)):
         P = fused(ml)
         rows += [{"filter": label, "dilate_px": r, "points": len(P), **hull(P, gt, masks, r)} for r in (0, 1, 2)]
     if args.reference is not None:

@@ -392,7 +392,8 @@ def fusion(args) -> dict:
     """Our fuser against pycolmap.stereo_fusion on the same workspace's depth maps."""
     import pycolmap
 
-    from cider_pipeline import fuse, fusekernel
+    from cider_pipeline import fuse
+    from cider_pipeline.fuse import kernel as fusekernel
 
     ws = Path(args.workspace)
     ours_ply = Path(args.out_dir) / "ours.ply"

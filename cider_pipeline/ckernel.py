@@ -1,4 +1,4 @@
-"""Loading the optional compiled kernels (``_fusekernel.c``, ``model/_agckernel.c``) with ctypes.
+"""Loading the optional compiled kernels (``fuse/_fusekernel.c``, ``model/_agckernel.c``) with ctypes.
 
 ``setup.py`` builds each as an *optional* extension: where no C compiler is found the install
 still succeeds and the code runs its numpy / torch path instead, slower, with the same results
@@ -15,7 +15,7 @@ import importlib.util
 import logging
 import os
 
-logger = logging.getLogger(__name__)
+logger = logging.getLogger("cider")
 
 
 def disabled(env: str) -> bool:
@@ -24,7 +24,7 @@ def disabled(env: str) -> bool:
 
 
 def load(module: str, version_symbol: str, version: int, env: str) -> ctypes.CDLL | None:
-    """The built extension ``module`` (e.g. ``cider_pipeline._fusekernel``) as a ctypes library,
+    """The built extension ``module`` (e.g. ``cider_pipeline.fuse._fusekernel``) as a ctypes library,
     or None: not built, switched off by ``env``, or of another interface version than
     ``version`` (what its ``version_symbol()`` returns: a stale build beside a changed source)."""
     if disabled(env):

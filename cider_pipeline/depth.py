@@ -27,6 +27,7 @@ from .geometry import Camera, fit_size, pad_size
 from .io import mvsnet
 from .io.images import read_image, write_image
 from .io.pfm import write_pfm
+from .raster import colors_at_depth_resolution
 from .utils import CiderError, file_fingerprint, settings_hash
 from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 from .weights import load_network
@@ -178,11 +179,9 @@ def read_depth_camera(root: Path, view: ws.View) -> Camera:
 
 def write_color_map(root: Path, view: ws.View, cam: Camera, image: np.ndarray | None = None) -> None:
     """``depth/NNNNNNNN_color.png``: the view's image resampled onto the depth map's grid
-    (:func:`~cider_pipeline.fuse.colors_at_depth_resolution`), what ``cider fuse`` colours the
+    (:func:`~cider_pipeline.raster.colors_at_depth_resolution`), what ``cider fuse`` colours the
     points with, so that fusion need not decode the photos again.  ``image``: the decoded photo,
     if at hand."""
-    from .fuse import colors_at_depth_resolution
-
     if image is None:
         image = read_image(view.image_path)
     image_cam = view.camera

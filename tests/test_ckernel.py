@@ -12,7 +12,7 @@ from cider_pipeline import ckernel
 def test_the_kernels_are_built_where_a_compiler_is():
     """setup.py builds them as optional extensions: with a C compiler on the machine they must be
     there (a failed build would silently leave fusion and the network on their slower paths)."""
-    from cider_pipeline import fusekernel
+    from cider_pipeline.fuse import kernel as fusekernel
     from cider_pipeline.model import agckernel
 
     cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]  # setuptools' choice
@@ -37,15 +37,15 @@ def test_a_missing_module_is_none():
 
 def test_a_stale_build_is_refused_with_a_warning(caplog):
     """A built library whose interface version is not the source's (a stale build) is not used."""
-    from cider_pipeline import fusekernel
+    from cider_pipeline.fuse import kernel as fusekernel
 
     if fusekernel.KERNEL is None:
         pytest.skip("the fusion kernel is not built")
     with caplog.at_level(logging.WARNING):
-        lib = ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", fusekernel.VERSION + 1,
+        lib = ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", fusekernel.VERSION + 1,
                            "CIDER_TEST_KERNEL")
     assert lib is None and "stale build" in caplog.text
     with caplog.at_level(logging.WARNING):  # a library without the version symbol: a foreign build
-        assert ckernel.load("cider_pipeline._fusekernel", "no_such_symbol", 1, "CIDER_TEST_KERNEL") is None
-    assert ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", fusekernel.VERSION,
+        assert ckernel.load("cider_pipeline.fuse._fusekernel", "no_such_symbol", 1, "CIDER_TEST_KERNEL") is None
+    assert ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", fusekernel.VERSION,
                         "CIDER_TEST_KERNEL") is not None

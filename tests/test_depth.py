@@ -153,7 +153,7 @@ def test_depth_writes_colour_maps_that_fuse_uses(tiny_workspace, caplog):
     import os
 
     from cider_pipeline import depth as depth_stage
-    from cider_pipeline import fuse
+    from cider_pipeline import fuse, raster
     from cider_pipeline.depth import read_depth_camera
     from cider_pipeline.io.images import read_image
 
@@ -163,7 +163,7 @@ def test_depth_writes_colour_maps_that_fuse_uses(tiny_workspace, caplog):
     for v in views:
         cam = read_depth_camera(root, v)
         cmap = read_image(ws.depth_paths(root, v.index)["color"])
-        np.testing.assert_array_equal(cmap, fuse.colors_of_view(v.image_path, v.camera, cam))
+        np.testing.assert_array_equal(cmap, raster.colors_of_view(v.image_path, v.camera, cam))
     summary = fuse.main(root, min_views=1, min_confidence=0.0, progress=False)
     assert summary["num_points"] > 100
     with_maps = (root / "fused.ply").read_bytes()
@@ -178,14 +178,14 @@ def test_depth_writes_colour_maps_that_fuse_uses(tiny_workspace, caplog):
     v = views[0]
     cam = read_depth_camera(root, v)
     cpath = ws.depth_paths(root, v.index)["color"]
-    photo = fuse.colors_of_view(v.image_path, v.camera, cam)
+    photo = raster.colors_of_view(v.image_path, v.camera, cam)
     write_image(cpath, np.zeros_like(photo))
-    assert not fuse.colors_of_view(v.image_path, v.camera, cam, cpath).any()          # the map is used
+    assert not raster.colors_of_view(v.image_path, v.camera, cam, cpath).any()        # the map is used
     st = os.stat(v.image_path)
     os.utime(cpath, ns=(st.st_atime_ns, st.st_mtime_ns - 10**9))                        # older than the photo
-    np.testing.assert_array_equal(fuse.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
+    np.testing.assert_array_equal(raster.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
     write_image(cpath, np.zeros((cam.height + 1, cam.width, 3), np.uint8))                # another size
-    np.testing.assert_array_equal(fuse.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
+    np.testing.assert_array_equal(raster.colors_of_view(v.image_path, v.camera, cam, cpath), photo)
     assert "is not the depth map's" in caplog.text
 
 

@@ -1,20 +1,20 @@
-/* Compiled kernels of cider_pipeline.fuse: the per-pixel work of fusion without numpy's
- * temporaries.  Built by setup.py as an optional extension and loaded with ctypes
- * (cider_pipeline/fusekernel.py); ctypes releases the GIL, so views and blocks run in threads.
+/* Compiled kernels of fusion (cider_pipeline/fuse/consistency.py): its per-pixel work without
+ * numpy's temporaries.  Built by setup.py as an optional extension and loaded with ctypes
+ * (cider_pipeline/fuse/kernel.py); ctypes releases the GIL, so views and blocks run in threads.
  * No Python headers are needed.
  *
  * Each function is the numpy code it replaces, operation by operation and in the same order
  * (sums left to right, no fused multiply-adds: built with -ffp-contract=off), so its results
- * are the same as the numpy path's, bit for bit (tests/test_fusekernel.py):
- *   cider_backproject       fuse._Views._fill (fuse._backproject)
+ * are the same as the numpy path's, bit for bit (tests/fuse/test_fuse_kernel.py):
+ *   cider_backproject       consistency._Views._fill (consistency._backproject)
  *   cider_normals           geometry.normals_from_depth(..., fallback_to_ray=True, pixels=...)
- *                           rotated to the world frame as in fuse._Views.normals_at
- *   cider_consistent_pairs  fuse._consistent_pairs
- *   cider_collect           a reference's counts, kept points and contributions in fuse.fuse_views
- *   cider_point_sums        the per-point sums at the end of fuse.fuse_views
+ *                           rotated to the world frame as in consistency._Views.normals_at
+ *   cider_consistent_pairs  consistency._consistent_pairs
+ *   cider_collect           a reference's counts, kept points and contributions in consistency.fuse_views
+ *   cider_point_sums        the per-point sums at the end of consistency.fuse_views
  *   cider_finish            the points, normals and colours from those sums
  *
- * The table (fuse._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
+ * The table (consistency._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
  * normal nx, ny, nz side by side, so that a gathered pixel is one cache line (the check alone
  * measured no faster for it than with six separate rows, docs/BENCHMARKS.md); valid is (total)
  * bool; pixel `total - 1` is the sentinel (never valid, XN = 0). */
@@ -237,7 +237,7 @@ CIDER_EXPORT void cider_point_sums(const int64_t *pt, const int64_t *pix, int64_
     }
 }
 
-/* One reference's bookkeeping after the check (the numpy code of fuse.fuse_views): its N
+/* One reference's bookkeeping after the check (the numpy code of consistency.fuse_views): its N
  * candidates' counts (1 + their consistent pairs), the kept ones (count >= min_views) ranked
  * in order, and their contributions: the kept candidates' pixels g_r first, then the kept pairs'
  * source pixels in the pairs' order, each with its point (pt_base + rank).  With dedup, every
@@ -279,7 +279,7 @@ CIDER_EXPORT int64_t cider_collect(const int64_t *cand, const int64_t *g_s, int6
     return j;
 }
 
-/* The fused points from their sums (cider_point_sums) and counts, as fuse.fuse_views computes
+/* The fused points from their sums (cider_point_sums) and counts, as consistency.fuse_views computes
  * them: the mean position and colour (rounded half to even, clipped to 0-255) and the
  * normalised normal sum, in float32 / uint8. */
 CIDER_EXPORT void cider_finish(const double *sums, const int32_t *counts, int64_t P,
@@ -301,7 +301,7 @@ CIDER_EXPORT void cider_finish(const double *sums, const int32_t *counts, int64_
     }
 }
 
-/* The interface's version: fusekernel.py refuses a build of another version (a stale build
+/* The interface's version: kernel.py refuses a build of another version (a stale build
  * beside a changed source); raise it with any change of the functions' arguments or results. */
 CIDER_EXPORT int cider_fusekernel_version(void) { return 2; }
 

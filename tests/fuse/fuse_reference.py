@@ -1,6 +1,6 @@
-"""The plain fusion loop, kept as the oracle of the batched one (cider_pipeline.fuse.fuse_views).
+"""The plain fusion loop, the oracle of the batched one (cider_pipeline.fuse.consistency.fuse_views).
 
-This is fuse_views as it was before the batched rewrite: one (reference, source) pair at a time,
+The consistency rule written the straightforward way: one (reference, source) pair at a time,
 projections through Camera.project (matrix products), sums per reference.  Tests compare the
 batched fuser with it on analytic scenes; it is not part of the package.
 """
@@ -10,7 +10,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cider_pipeline.fuse import FusionResult, _check_inputs, _valid_map
+from cider_pipeline.fuse.consistency import FusionResult, _check_inputs, _valid_map
 from cider_pipeline.geometry import Camera, normals_from_depth
 
 EDGE_REL_DEPTH = 0.05

@@ -1,22 +1,22 @@
-"""The compiled fusion kernel (cider_pipeline/_fusekernel.c via cider_pipeline.fusekernel)
+"""The compiled fusion kernel (cider_pipeline/fuse/_fusekernel.c via cider_pipeline.fuse.kernel)
 gives the numpy path's results bit for bit: each function against the numpy code it replaces,
 and whole fusions (colours, masks, noise, uneven sources, views of other sizes, the normal
 check) with and without it."""
 import numpy as np
 import pytest
 
-from cider_pipeline import fuse, fusekernel
+from cider_pipeline.fuse import consistency, kernel
 from cider_pipeline.geometry import Camera, look_at, normals_from_depth
 
-from test_fuse import sphere_scene, uneven_sphere_scene
+from fuse_scenes import sphere_scene, uneven_sphere_scene
 
-KERNEL = fusekernel.KERNEL
+KERNEL = kernel.KERNEL
 needs_kernel = pytest.mark.skipif(KERNEL is None, reason="the fusion kernel is not built (no C compiler?)")
 
 
 def test_switched_off_by_the_environment(monkeypatch):
     monkeypatch.setenv("CIDER_FUSION_KERNEL", "0")
-    assert fusekernel.load() is None
+    assert kernel.load() is None
 
 
 def bumpy_depth(rng, h=37, w=53):
@@ -41,12 +41,12 @@ def camera(w=53, h=37, angle=0.3):
 def test_backproject_and_normals_equal_numpys():
     rng = np.random.default_rng(0)
     depth, cam = bumpy_depth(rng), camera()
-    valid = fuse._valid_map(depth, None, 0.8, None)
+    valid = consistency._valid_map(depth, None, 0.8, None)
     h, w = depth.shape
     XN = np.zeros((h * w + 1, 6))
     KERNEL.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, XN, 0)
     rows, cols = np.nonzero(valid)
-    X = fuse._backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
+    X = consistency._backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
     flat = rows * w + cols
     for j in range(3):
         assert np.array_equal(XN[flat, j], X[j])
@@ -54,9 +54,9 @@ def test_backproject_and_normals_equal_numpys():
 
     # normals at every pixel, holes and odd depths included (0 where there is no depth)
     every = np.arange(h * w, dtype=np.int64)
-    KERNEL.normals(depth, np.linalg.inv(cam.K), fuse.EDGE_REL_DEPTH, every, cam.R, XN, 0)
+    KERNEL.normals(depth, np.linalg.inv(cam.K), consistency.EDGE_REL_DEPTH, every, cam.R, XN, 0)
     with np.errstate(invalid="ignore"):  # the inf depth
-        n_cam = normals_from_depth(depth, cam.K, fuse.EDGE_REL_DEPTH, fallback_to_ray=True).reshape(-1, 3)
+        n_cam = normals_from_depth(depth, cam.K, consistency.EDGE_REL_DEPTH, fallback_to_ray=True).reshape(-1, 3)
     n_cam = n_cam.astype(np.float64)
     for j in range(3):
         expected = n_cam[:, 0] * cam.R[0, j] + n_cam[:, 1] * cam.R[1, j] + n_cam[:, 2] * cam.R[2, j]
@@ -71,7 +71,7 @@ def test_the_kernel_writes_its_own_views_rows_only():
     """Views share the table: the kernel writes view i's rows only (from offset a)."""
     rng = np.random.default_rng(1)
     depth, cam = bumpy_depth(rng), camera()
-    valid = fuse._valid_map(depth, None, 0.8, None)
+    valid = consistency._valid_map(depth, None, 0.8, None)
     n = depth.size
     XN = np.full((3 * n + 1, 6), 7.0)
     KERNEL.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, XN, n)
@@ -81,10 +81,10 @@ def test_the_kernel_writes_its_own_views_rows_only():
 
 
 def fuse_both(monkeypatch, *args, **kw):
-    with_kernel = fuse.fuse_views(*args, **kw)
-    monkeypatch.setattr(fusekernel, "KERNEL", None)
-    without = fuse.fuse_views(*args, **kw)
-    monkeypatch.setattr(fusekernel, "KERNEL", KERNEL)
+    with_kernel = consistency.fuse_views(*args, **kw)
+    monkeypatch.setattr(kernel, "KERNEL", None)
+    without = consistency.fuse_views(*args, **kw)
+    monkeypatch.setattr(kernel, "KERNEL", KERNEL)
     return with_kernel, without
 
 
@@ -115,7 +115,7 @@ def test_fusion_with_the_kernel_views_of_other_sizes_and_many_blocks(monkeypatch
     for i in (1, 4):
         cams[i], depths[i], confs[i] = big[0][i], big[1][i], big[2][i]
     sources = [[j for j in range(6) if j != i] for i in range(6)]
-    monkeypatch.setattr(fuse, "_BLOCK", 1024)
+    monkeypatch.setattr(consistency, "_BLOCK", 1024)
     a, b = fuse_both(monkeypatch, depths, confs, cams, None, sources, max_normal_error=15.0)
     assert a.stats["num_points"] > 300
     assert_identical(a, b)
@@ -125,14 +125,14 @@ def test_fusion_with_the_kernel_views_of_other_sizes_and_many_blocks(monkeypatch
 def test_consistent_pairs_equal_numpys():
     """The pairs themselves, in the same order, on one reference of the sphere scene."""
     cams, depths, confs, sources = sphere_scene(n=8)
-    valid = [fuse._valid_map(d, c, 0.8, None) for d, c in zip(depths, confs)]
-    V = fuse._Views(depths, valid, cams)
+    valid = [consistency._valid_map(d, c, 0.8, None) for d, c in zip(depths, confs)]
+    V = consistency._Views(depths, valid, cams)
     V.normals_at(np.flatnonzero(V.valid))
-    proj = [fuse._projection(c) for c in cams]
-    geo = fuse._SourceGeometry(V, proj, depths, sources[0])
+    proj = [consistency._projection(c) for c in cams]
+    geo = consistency._SourceGeometry(V, proj, depths, sources[0])
     flat_r = np.flatnonzero(valid[0])
     args = (V, geo, proj[0], flat_r, 0, 64, depths[0].ravel(), 1.0, 0.01, np.cos(np.radians(10)))
-    cand, g_s = fuse._consistent_pairs(*args)
+    cand, g_s = consistency._consistent_pairs(*args)
     V.kernel = None  # the numpy path, on the same tables
-    cand_np, g_np = fuse._consistent_pairs(*args)
+    cand_np, g_np = consistency._consistent_pairs(*args)
     assert len(cand) > 1000 and np.array_equal(cand, cand_np) and np.array_equal(g_s, g_np)

@@ -1,10 +1,10 @@
-"""The compiled fusion kernels (``_fusekernel.c``), loaded with ctypes, or None.
+"""The compiled fusion kernels (``_fusekernel.c`` beside this file), loaded with ctypes, or None.
 
-``setup.py`` builds ``_fusekernel`` as an optional extension (:mod:`cider_pipeline.ckernel`):
-where no C compiler is found the install still succeeds and :mod:`cider_pipeline.fuse` runs
-its numpy code, which gives the same bytes, only slower (``tests/test_fusekernel.py``).
-``CIDER_FUSION_KERNEL=0`` in the environment makes fusion use numpy even where the kernel is
-built.
+``setup.py`` builds ``cider_pipeline.fuse._fusekernel`` as an optional extension
+(:mod:`cider_pipeline.ckernel`): where no C compiler is found the install still succeeds and
+:mod:`cider_pipeline.fuse.consistency` runs its numpy code, which gives the same bytes, only
+slower (``tests/fuse/test_fuse_kernel.py``).  ``CIDER_FUSION_KERNEL=0`` in the environment makes
+fusion use numpy even where the kernel is built.
 
 The functions take the arrays' data pointers (the arrays must be C-contiguous and of the dtypes
 named below); ctypes releases the GIL for each call, so the views and blocks of a fusion run in
@@ -16,7 +16,7 @@ import ctypes
 
 import numpy as np
 
-from . import ckernel
+from .. import ckernel
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 VERSION = 2  # cider_fusekernel_version() of the source beside this file
@@ -56,7 +56,7 @@ class Kernel:
     def backproject(self, depth: np.ndarray, valid: np.ndarray, Ki: np.ndarray, R: np.ndarray,
                     t: np.ndarray, XN: np.ndarray, a: int) -> None:
         """Writes the world points of ``depth``'s (float32 HxW) ``valid`` pixels into columns
-        0-2 of the (total, 6) float64 table ``XN`` at row ``a`` + flat pixel (``fuse._Views._fill``)."""
+        0-2 of the (total, 6) float64 table ``XN`` at row ``a`` + flat pixel (``consistency._Views._fill``)."""
         h, w = depth.shape
         Ki, R, t = (np.ascontiguousarray(m, np.float64) for m in (Ki, R, t))
         self._backproject(_ptr(depth, np.float32), _ptr(valid, np.bool_), h, w, _ptr(Ki, np.float64),
@@ -75,7 +75,7 @@ class Kernel:
 
     def consistent_pairs(self, XN, valid, P, Ws, Hs, offs, Pr, flat_r, a, W, depth_r,
                          max_reproj_error_sq, max_rel_depth_diff, min_cos_normal):
-        """``fuse._consistent_pairs`` (see there; the same pairs in the same order: by source,
+        """``consistency._consistent_pairs`` (see there; the same pairs in the same order: by source,
         then candidate), from the (total, 6) table ``XN``.  ``P`` (m, 3, 4), ``Ws``, ``Hs``, ``offs`` (m,) float64; the
         reprojection threshold squared; the normals are read only with ``min_cos_normal``."""
         m, n = len(Ws), len(flat_r)
@@ -129,7 +129,7 @@ class Kernel:
 
 def load() -> Kernel | None:
     """The built kernel, or None (not built, stale, or ``CIDER_FUSION_KERNEL=0``)."""
-    lib = ckernel.load("cider_pipeline._fusekernel", "cider_fusekernel_version", VERSION, ENV)
+    lib = ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", VERSION, ENV)
     return None if lib is None else Kernel(lib)
 
 

@@ -1,0 +1,255 @@
+"""Fusion: a workspace's per-view depth maps to one coloured point cloud with normals (``fused.ply``).
+
+The stage (:func:`main`, ``cider fuse``), step by step:
+
+1. its settings: a named preset of :data:`confs` and the caller's overrides;
+2. under the workspace lock, the views that have a depth map, a confidence map and a camera
+   (``depth/``), their object masks if a mask folder is given, and the fingerprints of all
+   these: when the record ``records/fuse.json`` says the PLY was made from exactly those
+   settings and inputs, it is kept;
+3. every view's depth, confidence, camera and mask is read (in threads), its colours decoded
+   while the views are fused;
+4. :func:`~cider_pipeline.fuse.consistency.fuse_views` fuses them: each view is checked against
+   the sources ``cider depth`` gave it;
+5. the PLY and the record are written.
+
+Where things are:
+
+- **the consistency rule** (when a reference pixel and a source pixel agree, how many must,
+  how the points, colours and normals are made): :mod:`cider_pipeline.fuse.consistency`, its
+  module docstring and ``_consistent_pairs``;
+- the compiled kernel doing the same per-pixel work bit for bit: :mod:`cider_pipeline.fuse.kernel`
+  and ``_fusekernel.c`` beside it;
+- colours and masks on the depth map's pixel grid (shared with ``cider depth``):
+  :mod:`cider_pipeline.raster`;
+- the stage's ritual (preset, lock, record): :mod:`cider_pipeline.stage`.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from tqdm import tqdm
+
+from .. import workspace as ws
+from ..geometry import camera_from_mvsnet
+from ..io import mvsnet
+from ..io.pfm import read_pfm
+from ..io.ply import write_ply
+from ..raster import colors_of_view, find_masks, read_mask
+from ..stage import Stage, resolve_preset, running
+from ..utils import CiderError, file_fingerprint
+from ..views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
+from .consistency import THREADS, FusionResult, fuse_views
+
+__all__ = ["FusionResult", "confs", "fuse_views", "main"]
+
+logger = logging.getLogger("cider")
+
+#: MVSNet's published values (DTU): probability 0.8, 1 px, 1 % depth, 3 consistent views.
+_PAPER = {
+    "min_confidence": 0.8,
+    "max_rel_depth_diff": 0.01,
+    "max_reproj_error": 1.0,
+    "min_views": 3,
+    "num_sources": 10,
+    "min_source_score": MIN_RELATIVE_SCORE,
+    "dedup": True,
+    "max_normal_error": None,
+}
+
+confs = {
+    "default": dict(_PAPER),
+    # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
+    # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
+    # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
+    # benchmark set (docs/BENCHMARKS.md, "Fusion against COLMAP's").
+    "normals": {**_PAPER, "max_normal_error": 10.0},
+    # Half the source views checked per reference: faster.
+    "fast": {**_PAPER, "num_sources": 5},
+    # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
+    "high": {**_PAPER, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
+}
+
+#: settings that records written before they existed lack, with the value that behaves as
+#: those records did: left out of the record while they have it, so such a record stays valid
+_RECORDED_SINCE = {"max_normal_error": None}
+
+
+def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
+         min_views: int | None = None, max_rel_depth_diff: float | None = None,
+         max_reproj_error: float | None = None, min_source_score: float | None = None,
+         max_normal_error: float | None = None, output=None,
+         overwrite: bool = False, progress: bool = True, masks=None) -> dict:
+    """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
+
+    Each view is checked against the sources ``cider depth`` gives it: those of ``pair.txt``
+    scoring at least ``min_source_score`` times the best one (:func:`~cider_pipeline.views.select_sources`),
+    up to ``num_sources``, among the views with depth maps.
+
+    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check
+    (:mod:`cider_pipeline.fuse.consistency`).
+
+    ``masks``: a folder of object masks (one image per view, see
+    :func:`~cider_pipeline.raster.find_masks`; white = object): pixels outside a view's mask are
+    neither fused nor used as evidence (COLMAP's ``StereoFusion.mask_path``).  Views without a
+    mask are fused whole, with a warning.
+
+    Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
+    views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
+    ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept).
+    """
+    t0 = time.time()
+    root = Path(workspace_dir)
+    settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
+                                "max_rel_depth_diff": max_rel_depth_diff,
+                                "max_reproj_error": max_reproj_error, "min_source_score": min_source_score,
+                                "max_normal_error": max_normal_error})
+    output = root / ws.FUSED if output is None else Path(output)
+    with running(root, create=False):
+        present, missing = _views_with_depth(root)
+        mask_files = _mask_files(masks, present)
+        run = Stage(root, "fuse", settings=ws.record_settings(settings, _RECORDED_SINCE),
+                    inputs=_fingerprints(root, present, mask_files), overwrite=overwrite)
+        record = run.up_to_date(settings=run.settings, inputs=run.inputs, output=str(output.resolve()),
+                                outputs=[output],
+                                check=lambda r: r.get("output_fingerprint") == file_fingerprint(output))
+        if record is not None:
+            return {**_summary_from_record(record), "skipped": True}
+
+        result = _fuse(root, present, mask_files, settings, progress)
+        if result.stats["num_points"] == 0:
+            logger.warning("fusion kept no points; the PLY is empty (try a lower min_confidence or min_views)")
+        write_ply(output, result.points, result.colors, result.normals)
+
+        summary = {
+            "output": str(output),
+            "num_points": result.stats["num_points"],
+            "views_histogram": result.stats["views_histogram"],
+            "num_views": len(present),
+            "skipped_views": [v.name for v in missing],
+            "time_s": round(time.time() - t0, 3),
+            "settings": settings,
+            "skipped": False,
+        }
+        run.write_record(
+            settings=run.settings,
+            inputs=run.inputs,
+            output=str(output.resolve()),
+            output_fingerprint=file_fingerprint(output),
+            summary={**summary, "views_histogram": {str(k): n for k, n in summary["views_histogram"].items()}},
+            per_view={v.name: s for v, s in zip(present, result.stats["per_view"])},
+        )
+    logger.info("fused %d points from %d views into %s", summary["num_points"], len(present), output)
+    return summary
+
+
+def _settings(conf: str, overrides: dict) -> dict:
+    """The preset ``conf`` with the ``overrides`` that are not None, checked and typed."""
+    settings = resolve_preset("fusion", confs, conf, overrides)
+    settings["min_confidence"] = float(settings["min_confidence"])
+    settings["max_rel_depth_diff"] = float(settings["max_rel_depth_diff"])
+    settings["max_reproj_error"] = float(settings["max_reproj_error"])
+    settings["min_views"] = int(settings["min_views"])
+    settings["num_sources"] = int(settings["num_sources"])
+    try:
+        settings["min_source_score"] = check_min_relative_score(settings["min_source_score"])
+    except ValueError as e:
+        raise CiderError(str(e)) from None
+    settings["dedup"] = bool(settings["dedup"])
+    mne = settings["max_normal_error"]
+    if mne is not None and not float(mne) >= 0:
+        raise CiderError(f"max_normal_error must be an angle in degrees (0 turns the check off), got {mne}")
+    settings["max_normal_error"] = None if mne is None or float(mne) == 0 else float(mne)  # 0: off
+    if settings["min_views"] < 1:
+        raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
+    return settings
+
+
+def _views_with_depth(root: Path) -> tuple[list[ws.View], list[ws.View]]:
+    """The workspace's views with a depth map, confidence and camera, and those without (warned)."""
+    present, missing = [], []
+    for v in ws.load_views(root):
+        p = ws.depth_paths(root, v.index)
+        (present if all(p[k].exists() for k in ("depth", "conf", "cam")) else missing).append(v)
+    if not present:
+        raise CiderError(f"no depth maps in {root / ws.DEPTH}; run 'cider depth' first")
+    for v in missing:
+        logger.warning("view %d (%s) has no depth map (or no confidence/camera); skipped", v.index, v.name)
+    return present, missing
+
+
+def _mask_files(masks, views: list[ws.View]) -> dict[str, Path]:
+    """The mask file of each view's image name in the folder ``masks`` (none without a folder);
+    a view without one is warned about and fused whole."""
+    if masks is None:
+        return {}
+    mask_files = find_masks(masks, [v.name for v in views])
+    for v in views:
+        if v.name not in mask_files:
+            logger.warning("no mask for view %d (%s) in %s; fused without a mask", v.index, v.name, masks)
+    return mask_files
+
+
+def _fingerprints(root: Path, views: list[ws.View], mask_files: dict[str, Path]) -> dict:
+    """What the fused cloud is made from: ``pair.txt``, the masks, and per view its depth,
+    confidence, camera and image."""
+    inputs = {"pair": file_fingerprint(root / ws.PAIR)}
+    for name, mp in mask_files.items():
+        inputs[f"mask:{name}"] = file_fingerprint(mp)
+    for v in views:
+        p = ws.depth_paths(root, v.index)
+        inputs[f"{v.index:08d}"] = [file_fingerprint(p[k]) for k in ("depth", "conf", "cam")] + [
+            file_fingerprint(v.image_path)]
+    return inputs
+
+
+def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict,
+          progress: bool) -> FusionResult:
+    """Read the views and fuse them (:func:`~cider_pipeline.fuse.consistency.fuse_views`)."""
+    position = {v.index: i for i, v in enumerate(views)}
+
+    def load(v):
+        p = ws.depth_paths(root, v.index)
+        depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
+        if depth.ndim != 2 or conf_map.shape != depth.shape:
+            raise CiderError(f"{p['conf']}: confidence {conf_map.shape} does not match depth {depth.shape}")
+        E, K, rng = mvsnet.read_cam(p["cam"])
+        cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
+        mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
+        return depth, conf_map, cam, mask
+
+    # the sources of pair.txt that `cider depth` would use (the same relative-score rule, up to
+    # num_sources of them), among the views with depth maps
+    sources = [[position[s] for s in select_sources(v.sources, len(v.sources), settings["min_source_score"])
+                if s in position][:settings["num_sources"]] for v in views]
+    # per view and independent: in threads (decoding and numpy release the GIL).  The colours
+    # are needed only when the fused points are summed, at the end: their decoding (the
+    # longest part of loading) goes on in the pool while the views are fused
+    with ThreadPoolExecutor(max_workers=THREADS) as pool:
+        loaded = list(tqdm(pool.map(load, views), total=len(views), desc="fuse: load", unit="view",
+                           disable=not progress))
+        depths, confs_, cameras, view_masks = (list(x) for x in zip(*loaded))
+        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam, ws.depth_paths(root, v.index)["color"])
+                  for v, cam in zip(views, cameras)]
+        try:
+            with tqdm(total=len(views), desc="fuse", unit="view", disable=not progress) as bar:
+                return fuse_views(depths, confs_, cameras, colors, sources,
+                                  min_confidence=settings["min_confidence"],
+                                  max_rel_depth_diff=settings["max_rel_depth_diff"],
+                                  max_reproj_error=settings["max_reproj_error"],
+                                  min_views=settings["min_views"], dedup=settings["dedup"],
+                                  max_normal_error=settings["max_normal_error"],
+                                  masks=view_masks if mask_files else None,
+                                  progress=lambda i: bar.update(1))
+        finally:
+            for f in colors:
+                f.cancel()
+
+
+def _summary_from_record(record: dict) -> dict:
+    summary = dict(record["summary"])
+    summary["views_histogram"] = {int(k): v for k, v in summary["views_histogram"].items()}
+    return summary

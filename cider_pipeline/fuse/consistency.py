@@ -1,0 +1,421 @@
+"""Geometric-consistency fusion: per-view depth maps to one coloured point cloud with normals.
+
+Fusion's consistency rule lives here: :func:`_consistent_pairs` checks it (steps 2-3 below) for
+a block of a reference view's pixels against all its sources, :func:`fuse_views` runs it over
+the views in order and turns the pixels that pass into points (step 4).
+
+Geometric-consistency fusion of MVSNet (Yao et al., ECCV 2018, sec. 4.2), which CIDER reuses:
+a reference pixel survives when its depth is confident and agrees with enough source views.
+
+For every reference view ``r`` (in order) and every pixel with ``conf >= min_confidence`` and
+``depth > 0`` (and inside ``masks[r]``, and not already fused, see *dedup*):
+
+1. back-project it to the world point ``X_r`` (:meth:`Camera.backproject`);
+2. for every source ``s`` in ``sources[r]``: project ``X_r`` into ``s`` and take the source
+   pixel that *contains* the projection (**nearest sampling**: column ``floor(u)``, row
+   ``floor(v)``, pixel centres at +0.5 as in :mod:`cider_pipeline.geometry`).  No bilinear
+   interpolation: it would invent depths across depth edges and between valid and invalid
+   pixels.  The source pixel must itself have ``conf >= min_confidence`` and ``depth > 0``;
+3. back-project that source pixel (its centre, at its own depth) to ``X_s`` and project
+   ``X_s`` into ``r``; the pair is consistent when the distance to the reference pixel centre is
+   ``< max_reproj_error`` pixels (at the depth maps' resolution) and
+   ``|z_r(X_s) - d_r| / d_r < max_rel_depth_diff``; with ``max_normal_error`` set (degrees;
+   not part of the MVSNet/CIDER rules, off in the ``default`` preset), also the angle between
+   the source pixel's and the reference pixel's normals (below) must be below it, as in
+   COLMAP's fusion (``StereoFusion.max_normal_error``, 10 deg there).
+
+   Because ``X_s`` is a real measurement (a pixel centre at its stored depth, as in COLMAP's
+   fusion) rather than an interpolated one, the reprojection error of a perfect surface is the
+   quantisation offset between the two pixel grids, up to ~0.7 px; thresholds below ~0.7 px
+   reject true matches.
+4. A pixel consistent with at least ``min_views - 1`` sources (``min_views`` counts the
+   reference itself: 3 = the reference and two sources, as in the MVSNet paper; MVSNet's
+   PyTorch ``eval.py`` instead asks for 3 *sources*) becomes one point: the mean of ``X_r``
+   and the consistent ``X_s``; its colour is the mean of those pixels' colours in their
+   own images (rounded to uint8); its normal the normalised mean of their normals.
+
+Normals come from the depth maps: the cross product of the back-projected horizontal and
+vertical neighbours (central differences; one-sided where a neighbour is missing or is across a
+depth edge, i.e. differs by more than ``EDGE_REL_DEPTH`` relative depth), oriented toward the
+camera that measured it; where neither side exists, the unit vector toward the camera.
+
+*dedup* (default on, like COLMAP's fusion): a source pixel that contributed to a fused point is
+marked used and is not taken as a reference pixel later, so a surface seen by n views is not
+emitted n times.  Used pixels remain valid *evidence* for later references.  The result depends
+on the order of the views and is deterministic.
+
+The per-pixel work (back-projection, normals, the consistency check, each reference's
+bookkeeping, the points' sums) runs in a small compiled kernel where the install built it
+(:mod:`cider_pipeline.fuse.kernel`; its timings in docs/BENCHMARKS.md), in numpy otherwise:
+the same bytes either way.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..geometry import Camera, normals_from_depth
+from . import kernel
+
+EDGE_REL_DEPTH = 0.05  # neighbours farther apart than this (relative depth) are across an edge
+THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, normals) in threads
+_BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
+_THREADED_BLOCKS = 4  # a reference's blocks are checked in threads when it has at least this many
+_THREADED_NORMALS = 32768  # normals of the views in threads when the views need this many on average
+
+
+@dataclass
+class FusionResult:
+    points: np.ndarray     # (P, 3) float32 world coordinates
+    colors: np.ndarray     # (P, 3) uint8 RGB
+    normals: np.ndarray    # (P, 3) float32 unit normals
+    num_views: np.ndarray  # (P,) int32: consistent views of each point, the reference included
+    stats: dict = field(default_factory=dict)
+    ref_views: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (P,) reference view (list position)
+
+
+def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
+               cameras: Sequence[Camera], colors: Sequence[np.ndarray | Future | None] | None,
+               sources: Sequence[Sequence[int]], min_confidence: float = 0.8,
+               max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
+               min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
+               dedup: bool = True, max_normal_error: float | None = None,
+               progress: Callable[[int], None] | None = None) -> FusionResult:
+    """Fuse depth maps by geometric consistency (see the module docstring for the method).
+
+    ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
+    ``cameras[i]`` at the depth map's resolution, ``colors[i]`` (HxWx3 uint8 at the depth
+    resolution, or a ``concurrent.futures.Future`` of one, waited for only when the colours are
+    summed at the end, so that decoding can overlap the fusion; None = grey), ``sources[i]``:
+    positions in these lists of the views to check view i against, ``masks[i]``: optional HxW
+    bool, False pixels are neither reference nor evidence.  ``max_normal_error``: degrees, or
+    None (no normal check).  ``progress(i)`` is called after reference view ``i``.
+
+    Each reference view is checked against all its sources in one batched pass (arrays of
+    sources x candidates); every point's sums (position, normal, colour) are taken at the end,
+    over the reference pixel first and then the consistent source pixels in the order of the
+    sources, as the plain per-pair loop does (``tests/fuse/fuse_reference.py``).
+
+    ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view
+    (``per_view``): ``candidates`` (confident pixels), ``already_fused`` (skipped by dedup),
+    ``fused`` (points emitted with this view as reference).
+    """
+    n = len(depths)
+    _check_inputs(depths, confs, cameras, colors, sources, masks)
+    if min_views < 1:
+        raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
+    min_cos_normal = _min_cos_normal(max_normal_error)
+    depths = [np.ascontiguousarray(d, dtype=np.float32) for d in depths]
+    valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
+                        min_confidence, None if masks is None else masks[i]) for i in range(n)]
+    V = _Views(depths, valid, cameras)
+    proj = [_projection(c) for c in cameras]
+    if min_cos_normal is not None:
+        V.normals_at(np.flatnonzero(V.valid))  # every pixel may be a reference or a source
+
+    # contributions of the kept points: global pixel and point id, per reference the reference
+    # pixels first, then the consistent source pixels in source order
+    contrib_pix, contrib_pt, out_cnt, out_ref, per_view = [], [], [], [], []
+    num_points = 0
+    with ThreadPoolExecutor(max_workers=THREADS) as pool:
+        for r in range(n):
+            H, W = depths[r].shape
+            a = V.offset[r]
+            valid_r = V.valid[a:a + H * W]
+            used_r = V.used[a:a + H * W]
+            flat_r = np.flatnonzero(valid_r & ~used_r)
+            already = int(np.count_nonzero(valid_r & used_r))
+            g_r = a + flat_r
+            N = len(flat_r)
+            src = [int(s) for s in sources[r]]
+            if src and N:
+                geo = _SourceGeometry(V, proj, depths, src)
+                depth_r = depths[r].ravel()
+                # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
+                # every candidate's pairs lie in one block, by source: the order of the sums holds
+                # (independent: in threads where there are many, numpy releases the GIL; with a
+                # few short blocks the threads' handing over of the GIL costs more than it gains)
+                step = max(256, _BLOCK // len(src))
+                starts = range(0, N, step)
+                found = list((pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
+                    V, geo, proj[r], flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
+                    min_cos_normal), starts))
+                cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
+                g_s = np.concatenate([g for _, g in found])
+            else:
+                cand = g_s = np.zeros(0, np.int64)
+            if V.kernel is not None:  # the same, in one pass
+                kept_count, pix_r, pt_r = V.kernel.collect(cand, g_s, N, g_r, min_views, num_points, dedup, V.used)
+                contrib_pix.append(pix_r)
+                contrib_pt.append(pt_r)
+                out_cnt.append(kept_count)
+                nk = len(kept_count)
+            else:
+                count = 1 + np.bincount(cand, minlength=N)  # the reference and its consistent pairs
+                keep = count >= min_views
+                nk = int(np.count_nonzero(keep))
+                rank = np.cumsum(keep) - 1  # candidate position -> kept position
+                kept = keep[cand]
+                g_src = g_s[kept]
+                contrib_pix += [g_r[keep], g_src]
+                contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
+                if dedup:
+                    V.used[g_src] = True
+                    V.used[g_r[keep]] = True
+                out_cnt.append(count[keep].astype(np.int32))
+            num_points += nk
+            out_ref.append(np.full(nk, r, np.int32))
+            per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
+            if progress is not None:
+                progress(r)
+
+    num_views = np.concatenate(out_cnt) if out_cnt else np.zeros(0, np.int32)
+    ks, cnt = np.unique(num_views, return_counts=True)
+    stats = {
+        "num_points": int(num_views.size),
+        "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
+        "per_view": per_view,
+    }
+    if n == 0:
+        z = np.zeros((0, 3), np.float32)
+        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views, stats)
+    pix, pt = np.concatenate(contrib_pix), np.concatenate(contrib_pt)
+    V.normals_at(pix)
+    color_table = _color_table(colors, depths, V.sentinel + 1)
+    num_views = num_views.astype(np.int32)
+    if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
+        points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, color_table, num_points),
+                                               num_views)
+    else:
+        def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+            return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
+
+        k = num_views.astype(np.float64)[:, None]
+        sum_nrm = sums(V.normal)
+        points = (sums(V.X) / k).astype(np.float32)
+        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+        normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        col = np.clip(np.round(sums(color_table) / k), 0, 255).astype(np.uint8)
+    return FusionResult(points, col, normals, num_views, stats, np.concatenate(out_ref))
+
+
+# --- the rule: a block of reference pixels against the sources ------------------------------
+
+def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: np.ndarray, a: int, W: int,
+                      depth_r: np.ndarray, max_reproj_error: float, max_rel_depth_diff: float,
+                      min_cos_normal: float | None = None):
+    """The consistent (candidate, source pixel) pairs of reference candidates ``flat_r`` (flat
+    pixels of the reference, which starts at ``a`` in ``V`` and is ``W`` wide): candidate
+    positions in ``flat_r`` and global source pixels, ordered by source, then candidate.
+    ``min_cos_normal``: also require this cosine between the two pixels' normals (``V.normal``
+    filled at every valid pixel).  The compiled kernel (:mod:`~cider_pipeline.fuse.kernel`), where
+    built, gives the same pairs in the same order."""
+    if V.kernel is not None:
+        return V.kernel.consistent_pairs(V.XN, V.valid, geo.P34, geo.W1, geo.H1, geo.offset1, Pr, flat_r, int(a),
+                                         int(W), depth_r, max_reproj_error * max_reproj_error, max_rel_depth_diff,
+                                         min_cos_normal)
+    g_r = a + flat_r
+    x, y, z = V.X[0, g_r], V.X[1, g_r], V.X[2, g_r]
+    P = geo.P
+    # (one division per projection, and squared distances: the compiled kernel's arithmetic)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = P[2][0] * x + P[2][1] * y + P[2][2] * z + P[2][3]  # (m, n): depth in each source
+        izs = 1.0 / zs
+        us = np.floor((P[0][0] * x + P[0][1] * y + P[0][2] * z + P[0][3]) * izs)
+        vs = np.floor((P[1][0] * x + P[1][1] * y + P[1][2] * z + P[1][3]) * izs)
+        inside = (zs > 0) & (us >= 0) & (us < geo.W) & (vs >= 0) & (vs < geo.H)
+    g_s = np.where(inside, vs * geo.W + us + geo.offset, V.sentinel).astype(np.int64).ravel()
+    pair = np.flatnonzero(V.valid[g_s])  # pairs whose source pixel is valid, by source then candidate
+    g_s = g_s[pair]
+    cand = pair % len(flat_r)
+    # the source pixels' points, back into the reference
+    xs, ys, zs = V.X[0, g_s], V.X[1, g_s], V.X[2, g_s]
+    f = flat_r[cand]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zb = Pr[2, 0] * xs + Pr[2, 1] * ys + Pr[2, 2] * zs + Pr[2, 3]
+        izb = 1.0 / zb
+        du = (Pr[0, 0] * xs + Pr[0, 1] * ys + Pr[0, 2] * zs + Pr[0, 3]) * izb - (f % W + 0.5)
+        dv = (Pr[1, 0] * xs + Pr[1, 1] * ys + Pr[1, 2] * zs + Pr[1, 3]) * izb - (f // W + 0.5)
+        d = depth_r[f].astype(np.float64)
+        good = (du * du + dv * dv < max_reproj_error * max_reproj_error) & (np.abs(zb - d) < max_rel_depth_diff * d)
+    cand, g_s = cand[good], g_s[good]
+    if min_cos_normal is not None:
+        n, g_c = V.normal, a + flat_r[cand]
+        ok = n[0, g_c] * n[0, g_s] + n[1, g_c] * n[1, g_s] + n[2, g_c] * n[2, g_s] >= min_cos_normal
+        cand, g_s = cand[ok], g_s[ok]
+    return cand, g_s
+
+
+# --- the per-pixel tables the rule reads -----------------------------------------------------
+
+class _Views:
+    """All views' per-pixel data, flat and concatenated (view ``i`` at ``offset[i]`` ... +
+    ``H_i W_i``), plus one sentinel pixel at the end that is never valid: validity, depth, and at
+    valid pixels the back-projected world point (x, y, z) and the world normal (0 elsewhere)."""
+
+    def __init__(self, depths: list[np.ndarray], valid: list[np.ndarray], cameras: Sequence[Camera]):
+        sizes = [d.size for d in depths]
+        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        total = int(self.offset[-1]) + 1  # + the sentinel
+        self.sentinel = total - 1
+        self.valid = np.zeros(total, bool)
+        self.kernel = kernel.KERNEL  # the compiled kernel, or None: numpy
+        if self.kernel is not None:  # the kernel's table: a pixel's point and normal side by side
+            self.XN = np.zeros((total, 6))
+            self.X, self.normal = self.XN[:, :3].T, self.XN[:, 3:].T  # (3, total) views of it
+        else:
+            self.XN = None
+            self.X = np.zeros((3, total))
+            self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
+        self._have_normal = np.zeros(total, bool)
+        self.used = np.zeros(total, bool)
+        self._depths, self._cameras = depths, cameras
+
+        def fill(i):  # independent per view: in threads (numpy releases the GIL)
+            self._fill(i, depths[i], valid[i], cameras[i])
+
+        with ThreadPoolExecutor(max_workers=THREADS) as pool:
+            list(pool.map(fill, range(len(depths))))
+
+    def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
+        a, b = self.offset[i], self.offset[i + 1]
+        self.valid[a:b] = valid.ravel()
+        if self.kernel is not None:
+            self.kernel.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, self.XN, int(a))
+            return
+        rows, cols = np.nonzero(valid)
+        flat = a + rows * depth.shape[1] + cols
+        X = _backproject(cam, cols + 0.5, rows + 0.5, depth[rows, cols].astype(np.float64))
+        for j in range(3):
+            self.X[j, flat] = X[j]
+
+    def normals_at(self, pixels: np.ndarray) -> None:
+        """Fills the world normals table (``normal``, and ``XN`` with the kernel) at the global
+        ``pixels`` (only the fused
+        points' pixels need normals: computed per pixel from its neighbourhood, so a subset gives
+        the same values as all valid pixels)."""
+        need = np.zeros(self.valid.size, bool)
+        need[pixels] = True
+        need &= ~self._have_normal  # computed by an earlier call
+        self._have_normal |= need
+
+        def fill(i):  # independent per view: in threads (numpy releases the GIL)
+            depth, cam = self._depths[i], self._cameras[i]
+            a, b = self.offset[i], self.offset[i + 1]
+            flat = np.flatnonzero(need[a:b])
+            if not flat.size:
+                return
+            if self.kernel is not None:
+                self.kernel.normals(depth, np.linalg.inv(cam.K), EDGE_REL_DEPTH, flat, cam.R, self.XN, int(a))
+                return
+            rows, cols = np.divmod(flat, depth.shape[1])
+            n_cam = normals_from_depth(depth, cam.K, EDGE_REL_DEPTH, fallback_to_ray=True,
+                                       pixels=(rows, cols)).astype(np.float64)
+            R = cam.R
+            for j in range(3):
+                self.normal[j, a + flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
+
+        views = range(len(self._depths))
+        if np.count_nonzero(need) < _THREADED_NORMALS * len(views):  # small views: the GIL hand-over costs more
+            list(map(fill, views))
+        else:
+            with ThreadPoolExecutor(max_workers=THREADS) as pool:
+                list(pool.map(fill, views))
+
+
+class _SourceGeometry:
+    """The sources of one reference, stacked for broadcasting over (source, candidate): their
+    projections (rows of ``[K R | K t]``), sizes and offsets in :class:`_Views`."""
+
+    def __init__(self, V: _Views, proj: list[np.ndarray], depths: list[np.ndarray], src: list[int]):
+        # flat and contiguous (what the compiled kernel reads); the (m, 1) columns are views of them
+        self.P34 = np.stack([proj[s] for s in src]).astype(np.float64)  # (m, 3, 4)
+        self.W1 = np.array([depths[s].shape[1] for s in src], np.float64)
+        self.H1 = np.array([depths[s].shape[0] for s in src], np.float64)
+        self.offset1 = V.offset[src].astype(np.float64)
+        self.P = [[self.P34[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
+        self.W, self.H, self.offset = self.W1[:, None], self.H1[:, None], self.offset1[:, None]
+
+
+def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float,
+               mask: np.ndarray | None) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth) & (depth > 0)
+        if conf is not None:
+            valid &= conf >= min_confidence  # NaN confidence is not confident
+    if mask is not None:
+        valid &= np.asarray(mask, dtype=bool)
+    return valid
+
+
+def _projection(cam: Camera) -> np.ndarray:
+    """``[K R | K t]`` (3x4) of a pinhole camera (``K``'s last row ``0 0 1``): row 2 gives the
+    depth ``z``, rows 0 and 1 divided by it the pixel coordinates."""
+    return np.hstack([cam.K @ cam.R, (cam.K @ cam.t)[:, None]])
+
+
+def _backproject(cam: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
+    """World x, y, z of pixels ``(u, v)`` at depths ``d``: :meth:`Camera.backproject` written
+    component-wise (no (N, 3) matrix products, which go through multi-threaded BLAS)."""
+    Ki, R, t = np.linalg.inv(cam.K), cam.R, cam.t
+    c = [(Ki[i, 0] * u + Ki[i, 1] * v + Ki[i, 2]) * d - t[i] for i in range(3)]
+    return [c[0] * R[0, j] + c[1] * R[1, j] + c[2] * R[2, j] for j in range(3)]
+
+
+# --- inputs and outputs of fuse_views --------------------------------------------------------
+
+def _check_inputs(depths, confs_, cameras, colors, sources, masks) -> None:
+    n = len(depths)
+    for what, seq in (("confs", confs_), ("cameras", cameras), ("colors", colors),
+                      ("sources", sources), ("masks", masks)):
+        if seq is not None and len(seq) != n:
+            raise ValueError(f"fuse_views: {len(seq)} {what} for {n} depth maps")
+    for i, (d, cam) in enumerate(zip(depths, cameras)):
+        d = np.asarray(d)
+        if d.shape != (cam.height, cam.width):
+            raise ValueError(f"fuse_views: depth map {i} is {d.shape[::-1]} (WxH) but its camera "
+                             f"is {cam.width}x{cam.height}; pass cameras at the depth resolution")
+        for what, seq, shape in (("confidence", confs_, d.shape), ("colour image", colors, d.shape + (3,)),
+                                 ("mask", masks, d.shape)):
+            if seq is not None and seq[i] is not None and not isinstance(seq[i], Future) \
+                    and np.asarray(seq[i]).shape != shape:
+                raise ValueError(f"fuse_views: {what} {i} has shape {np.asarray(seq[i]).shape}, "
+                                 f"expected {shape}")
+        for s in sources[i]:
+            if not 0 <= int(s) < n or int(s) == i:
+                raise ValueError(f"fuse_views: view {i} lists invalid source {s}")
+
+
+def _min_cos_normal(max_normal_error: float | None) -> float | None:
+    """The cosine of ``max_normal_error`` (degrees), None for no check (None, or >= 180)."""
+    if max_normal_error is None:
+        return None
+    e = float(max_normal_error)
+    if not 0 < e:
+        raise ValueError(f"max_normal_error must be positive (degrees), got {max_normal_error}")
+    return None if e >= 180 else float(np.cos(np.radians(e)))
+
+
+def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
+    """(3, total) uint8 colours of all views' pixels, concatenated like :class:`_Views`
+    (grey 128 for views without colours); resolves colour futures, checking their shapes.
+    (uint8, not float: an eighth of the memory to gather from, the same exact integer sums.)"""
+    table = np.full((3, total), 128, np.uint8)
+    if colors is None:
+        return table
+    a = 0
+    for i, d in enumerate(depths):
+        c = colors[i]
+        if isinstance(c, Future):
+            c = c.result()
+        if c is not None:
+            c = np.asarray(c)
+            if c.shape != d.shape + (3,):
+                raise ValueError(f"fuse_views: colour image {i} has shape {c.shape}, expected {d.shape + (3,)}")
+            table[:, a:a + d.size] = c.reshape(-1, 3).T
+        a += d.size
+    return table

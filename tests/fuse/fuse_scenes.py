@@ -1,0 +1,73 @@
+"""Analytic scenes for the fusion tests: depth maps of a sphere rendered by ray-sphere
+intersection at every pixel centre, and of fronto-parallel planes, so that any fused point off
+the surface is the fusion's fault."""
+import numpy as np
+
+from cider_pipeline.geometry import Camera, look_at
+
+RADIUS = 1.0
+
+
+def ring_cameras(n, W=64, H=48, dist=4.0):
+    """n cameras on a (slightly wavy) ring of radius ``dist`` looking at the origin."""
+    f = 1.2 * W
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        C = [dist * np.cos(a), dist * np.sin(a), 0.3 * np.sin(3 * a)]
+        R, t = look_at(C, [0, 0, 0])
+        cams.append(Camera(K, R, t, W, H, name=f"v{i}"))
+    return cams
+
+
+def sphere_hits(cam, r=RADIUS):
+    """(depth HxW float32, 0 off the sphere; world points HxWx3) of a sphere at the origin."""
+    uv = cam.pixel_grid().reshape(-1, 2)
+    # world directions whose camera-z component is 1: the ray parameter is the depth
+    rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(cam.K).T @ cam.R
+    C = cam.center
+    a, b, c = np.sum(rays * rays, 1), rays @ C, C @ C - r * r
+    disc = b * b - a * c
+    d = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, 0.0)
+    X = C + rays * d[:, None]
+    return d.reshape(cam.height, cam.width).astype(np.float32), X.reshape(cam.height, cam.width, 3)
+
+
+def sphere_scene(n=8, W=64, H=48):
+    cams = ring_cameras(n, W, H)
+    depths = [sphere_hits(c)[0] for c in cams]
+    confs = [(d > 0).astype(np.float32) for d in depths]
+    sources = [[j for j in range(n) if j != i] for i in range(n)]
+    return cams, depths, confs, sources
+
+
+def uneven_sphere_scene():
+    """The sphere scene made harder: a noisy view, an unconfident region, random colours and a
+    view without, a mask, uneven source lists and a view without sources."""
+    cams, depths, confs, sources = sphere_scene(n=8)
+    rng = np.random.default_rng(3)
+    depths[3] = depths[3] * (1 + 0.01 * rng.standard_normal(depths[3].shape)).astype(np.float32)
+    confs[5] = np.where(rng.random(confs[5].shape) < 0.3, 0.5, confs[5]).astype(np.float32)
+    colors = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in cams]
+    colors[2] = None
+    masks = [None] * len(cams)
+    masks[1] = np.ones((48, 64), bool)
+    masks[1][:, :20] = False
+    sources = [s[: 3 + i % 5] for i, s in enumerate(sources)]
+    sources[6] = []
+    return cams, depths, confs, colors, masks, sources
+
+
+def plane_cameras(xs, W=40, H=30, f=50.0):
+    """Cameras with R = I at (x, 0, 0) for x in xs: the image's top half sees world y < 0."""
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    return [Camera(K, np.eye(3), [-x, 0.0, 0.0], W, H) for x in xs]
+
+
+def plane_depth(cam, z=5.0):
+    return np.full((cam.height, cam.width), z, np.float32)
+
+
+def radial_error(points):
+    return np.abs(np.linalg.norm(points, axis=1) - RADIUS) / RADIUS

@@ -37,6 +37,7 @@ from .model import FEATURE_OFFSET
 from .model.engine.optimize import for_inference
 from .model.engine.tiling import estimate_bytes, plan_tile, tiled_forward
 from .preview import confidence_preview, depth_preview
+from .raster import colors_at_depth_resolution
 from .stage import Stage, resolve_preset, running
 from .utils import CiderError, atomic_write_text, file_fingerprint, settings_hash, steady_malloc
 from .views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
@@ -179,11 +180,9 @@ def read_depth_camera(root: Path, view: ws.View) -> Camera:
 
 def write_color_map(root: Path, view: ws.View, cam: Camera, image: np.ndarray | None = None) -> None:
     """``depth/NNNNNNNN_color.png``: the view's image resampled onto the depth map's grid
-    (:func:`~cider_pipeline.fuse.colors_at_depth_resolution`), what ``cider fuse`` colours the
+    (:func:`~cider_pipeline.raster.colors_at_depth_resolution`), what ``cider fuse`` colours the
     points with, so that fusion need not decode the photos again.  ``image``: the decoded photo,
     if at hand."""
-    from .fuse import colors_at_depth_resolution
-
     if image is None:
         image = read_image(view.image_path)
     image_cam = view.camera

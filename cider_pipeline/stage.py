@@ -207,6 +207,21 @@ def _recorded_files(node) -> dict[str, list]:
     return out
 
 
+def require_intact(root, producer: str, paths: Iterable[Path]) -> None:
+    """Raise CiderError when one of ``paths``, files the stage ``producer`` wrote and recorded,
+    is damaged: the message names the file and the command that makes it again.  Files the
+    record does not list (an older cider's) are not checked."""
+    root = Path(root)
+    record = ws.read_record(root, producer) or {}
+    files = _recorded_files(record.get("outputs", {}))
+    wanted = {relative(root, p) for p in paths}
+    bad = check_files(root, {k: v for k, v in files.items() if k in wanted})
+    if bad:
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise CiderError(f"{root / bad[0][0]}: damaged ({bad[0][1]}){more}; "
+                         f"rerun 'cider {producer} {root}' to make it again")
+
+
 def damaged_outputs(root) -> dict:
     """What ``cider check`` reports: for every stage record of the workspace ``root``, the files
     it recorded and those now damaged.  Changes nothing.

@@ -39,7 +39,7 @@ from ..io import mvsnet
 from ..io.pfm import read_pfm
 from ..io.ply import write_ply
 from ..raster import colors_of_view, find_masks, read_mask
-from ..stage import Stage, resolve_preset, running
+from ..stage import Stage, require_intact, resolve_preset, running
 from ..utils import CiderError, file_fingerprint
 from ..views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 from .consistency import THREADS, FusionResult, fuse_views
@@ -110,12 +110,15 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     output = root / ws.FUSED if output is None else Path(output)
     with running(root, create=False):
         present, missing = _views_with_depth(root)
+        require_intact(root, "depth", [ws.depth_paths(root, v.index)[k] for v in present
+                                       for k in ("depth", "conf", "cam", "color")])
         mask_files = _mask_files(masks, present)
         run = Stage(root, "fuse", settings=ws.record_settings(settings, _RECORDED_SINCE),
                     inputs=_fingerprints(root, present, mask_files), overwrite=overwrite)
         record = run.up_to_date(settings=run.settings, inputs=run.inputs, output=str(output.resolve()),
                                 outputs=[output],
-                                check=lambda r: r.get("output_fingerprint") == file_fingerprint(output))
+                                check=lambda r: r.get("output_fingerprint") == file_fingerprint(output)
+                                and not run.damaged(r.get("outputs")))
         if record is not None:
             return {**_summary_from_record(record), "skipped": True}
 
@@ -139,6 +142,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
             inputs=run.inputs,
             output=str(output.resolve()),
             output_fingerprint=file_fingerprint(output),
+            outputs=run.fingerprints([output]),
             summary={**summary, "views_histogram": {str(k): n for k, n in summary["views_histogram"].items()}},
             per_view={v.name: s for v, s in zip(present, result.stats["per_view"])},
         )
@@ -213,7 +217,10 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
 
     def load(v):
         p = ws.depth_paths(root, v.index)
-        depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
+        try:
+            depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
+        except CiderError as e:
+            raise CiderError(f"{e}; rerun 'cider depth {root}' to make it again") from None
         if depth.ndim != 2 or conf_map.shape != depth.shape:
             raise CiderError(f"{p['conf']}: confidence {conf_map.shape} does not match depth {depth.shape}")
         E, K, rng = mvsnet.read_cam(p["cam"])

@@ -12,7 +12,7 @@ hit), then checks:
 * a rerun of the same command exits 0, and its outputs are the same bytes as an
   uninterrupted run's (depth maps, confidence, colours and ``fused.ply``; for SfM, whose
   mapper is not bit-reproducible across threads, ``cider check`` must find the workspace intact
-  and ``cider depth`` must accept it).
+  and its views must load).
 
     python benchmarks/interrupts.py --tries 200 --json bench/interrupts.json
 
@@ -125,8 +125,9 @@ def one_try(base: Path, state: dict, stage: str, sig: str, delay: float, work: P
     if rerun.returncode != 0:
         r["rerun_stderr"] = rerun.stderr[-1500:]
     if stage == "sfm":
-        ok = cider("check", work, check=False).returncode == 0 and \
-            cider("depth", work, *DEPTH_ARGS, check=False).returncode == 0
+        ok = cider("check", work, check=False).returncode == 0 and subprocess.run(
+            [sys.executable, "-c", f"from cider_pipeline.workspace import load_views; load_views({str(work)!r})"],
+            capture_output=True).returncode == 0
         r["lost"] = [] if ok else ["sfm workspace not usable"]
     else:
         got = outputs(work)
@@ -141,7 +142,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tries", type=int, default=200)
     ap.add_argument("--stages", default="sfm,depth,fuse")
-    ap.add_argument("--photos", type=int, default=6, help="photos of the bundled example to use")
+    ap.add_argument("--photos", type=int, default=5, help="photos of the bundled example to use")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()

@@ -1,11 +1,14 @@
-"""Shared fixtures: paths to the real data beside the repo, and a tiny workspace made here."""
+"""Shared fixtures: paths to the real data beside the repo, a tiny workspace made here, and
+small synthetic scenes (ring cameras, a COLMAP model of them)."""
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cider_pipeline.geometry import Camera, look_at
+from cider_pipeline.io import colmap as colmap_io
 from cider_pipeline.io.images import write_image
+from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -26,8 +29,6 @@ def ring_cameras(n=6, radius=2.0, width=64, height=48, f=60.0, height_z=0.5):
 def noise_workspace(ws, cams, photos, seed=0):
     """A workspace at ``ws`` of noise images (written to ``photos``) seen by ``cams``, with
     points on the unit sphere's front as the SfM points."""
-    from cider_pipeline.sfm import write_workspace_from_cameras
-
     rng = np.random.default_rng(seed)
     photos.mkdir(parents=True)
     paths = []
@@ -45,6 +46,38 @@ def noise_workspace(ws, cams, photos, seed=0):
         vis.append(np.nonzero(ok)[0])
     write_workspace_from_cameras(ws, paths, cams, pts, vis)
     return ws
+
+
+def noise_image(path, w=64, h=48, seed=0):
+    rng = np.random.default_rng(seed)
+    write_image(path, rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+
+
+def ring_scene(n=6, num_points=120, seed=0, size=(320, 240)):
+    """``n`` cameras on half a ring (neighbours about 15 degrees apart) around ``num_points``
+    random points in a cube, and the indices of the points each camera sees."""
+    rng = np.random.default_rng(seed)
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / (2 * n)
+        R, t = look_at([3 * np.cos(a), 3 * np.sin(a), 0.5], [0, 0, 0])
+        K = np.array([[300.0, 0, size[0] / 2], [0, 300.0, size[1] / 2], [0, 0, 1]])
+        cams.append(Camera(K, R, t, size[0], size[1], name=f"img{i:02d}.png"))
+    points = rng.uniform(-0.4, 0.4, (num_points, 3))
+    vis = []
+    for c in cams:
+        uv, z = c.project(points)
+        ok = (z > 0) & (uv[:, 0] > 0) & (uv[:, 0] < c.width) & (uv[:, 1] > 0) & (uv[:, 1] < c.height)
+        vis.append(np.flatnonzero(ok))
+    return cams, points, vis
+
+
+def write_pinhole_model(folder, image_dir, cams, points, vis):
+    """A PINHOLE COLMAP model of ``cams`` in ``folder`` and a noise photo per camera in ``image_dir``."""
+    image_dir.mkdir(parents=True, exist_ok=True)
+    for i, c in enumerate(cams):
+        noise_image(image_dir / c.name, c.width, c.height, seed=i)
+    colmap_io.write_model(folder, cams, points, vis, [c.name for c in cams])
 
 
 @pytest.fixture

@@ -18,14 +18,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cider_pipeline import depth, sfm, workspace
+from cider_pipeline import depth, workspace
 from cider_pipeline.io import mvsnet
 from cider_pipeline.io.images import write_image
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.lock import LOCK_NAME
+from cider_pipeline.sfm import workspace_writer
 from cider_pipeline.views import select_sources
 
-from conftest import noise_workspace, one_line_error, ring_cameras, run
+from conftest import noise_workspace, one_line_error, ring_cameras, ring_scene, run, write_pinhole_model
 
 REPO = Path(__file__).resolve().parents[1]
 # planesweep: bit-identical whatever the thread count (the network's last bits depend on it)
@@ -175,15 +176,13 @@ def test_interrupted_fuse_keeps_the_previous_cloud_and_resumes(tiny_workspace, m
 
 
 def test_interrupted_sfm_keeps_the_previous_workspace_and_redoes(tmp_path, monkeypatch):
-    from test_sfm import ring_scene, write_pinhole_model
-
     cams, points, vis = ring_scene()
     write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams, points, vis)
     out = tmp_path / "ws"
     args = ["sfm", tmp_path / "photos", out, "--from-colmap", tmp_path / "model"]
     assert run(*args)[0] == 0
     first = snapshot(out)
-    real = sfm.replace_outputs
+    real = workspace_writer.replace_outputs
 
     def interrupted(staging, dest, entries):  # Ctrl-C after the first output was swapped
         if Path(dest) == out:
@@ -191,12 +190,12 @@ def test_interrupted_sfm_keeps_the_previous_workspace_and_redoes(tmp_path, monke
             raise KeyboardInterrupt
         real(staging, dest, entries)
 
-    monkeypatch.setattr(sfm, "replace_outputs", interrupted)
+    monkeypatch.setattr(workspace_writer, "replace_outputs", interrupted)
     code, text = run(*args, "--overwrite")
     assert code == 130 and "interrupted" in text
     assert not workspace.record_path(out, "sfm").exists()  # a half-swapped workspace is not up to date
     assert temporary_files(out) == []
-    monkeypatch.setattr(sfm, "replace_outputs", real)
+    monkeypatch.setattr(workspace_writer, "replace_outputs", real)
     code, text = run(*args)
     assert code == 0 and "up to date" not in text, text
     now = snapshot(out)
@@ -363,8 +362,6 @@ def test_changed_image_recomputes_only_the_views_that_use_it(tiny_workspace):
 
 
 def test_an_added_photo_redoes_sfm_then_the_stale_depth(tmp_path):
-    from test_sfm import ring_scene, write_pinhole_model
-
     cams, points, vis = ring_scene(n=7)
     write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams[:6], points, vis[:6])
     out = tmp_path / "ws"

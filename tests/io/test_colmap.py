@@ -8,7 +8,7 @@ from cider_pipeline.geometry import Camera, look_at
 from cider_pipeline.io import colmap as colmap_io
 from cider_pipeline.io.colmap import SparseModel, read_colmap_array, read_model, write_colmap_array
 from cider_pipeline.io.images import write_image
-from cider_pipeline.sfm import write_workspace_from_cameras
+from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
 from cider_pipeline.utils import CiderError
 
 

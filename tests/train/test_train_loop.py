@@ -91,7 +91,7 @@ def test_self_supervised_batches_from_a_real_workspace_are_mixed_in(tmp_path):
 def _workspace_with_keypoints(tmp_path):
     """A `cider sfm`-like workspace (images, cams, pair, a sparse model) of a rendered scene."""
     from cider_pipeline.io.images import write_image
-    from cider_pipeline.sfm import write_workspace_from_cameras
+    from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
     from cider_pipeline.train.synthetic import SceneConfig, generate_scene, sparse_points
 
     scene = generate_scene(5, SceneConfig(num_views=4, width=128, height=96, rig="ring"))

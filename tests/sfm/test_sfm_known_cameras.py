@@ -1,30 +1,25 @@
-"""The SfM stage with known cameras (``sfm.main(..., cameras=PATH)``): matching images to
-cameras, the input checks, and a real run on six views of templeSparseRing with its GT cameras."""
+"""SfM with known cameras (cider_pipeline/sfm/known_cameras.py, ``sfm.main(..., cameras=PATH)``):
+matching images to cameras, the input checks, and a real run on six views of
+examples/templeSparseRing with its ground-truth cameras."""
 import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
+from conftest import EXAMPLE, noise_image
 from cider_pipeline import sfm, workspace
 from cider_pipeline.geometry import Camera, look_at
 from cider_pipeline.io import colmap as colmap_io
 from cider_pipeline.io import mvsnet
 from cider_pipeline.io.gtcams import read_gt_cameras
-from cider_pipeline.io.images import write_image
+from cider_pipeline.sfm import known_cameras
 from cider_pipeline.utils import CiderError
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-TEMPLE = DATA / "templeSparseRing"
+PAR = EXAMPLE.parent / "templeSR_par.txt"  # the ground-truth cameras of examples/templeSparseRing
 # the README's tight bounding box of the temple
 BOX = np.array([[-0.073568, 0.021728, -0.012445], [0.028855, 0.181892, 0.062736]])
-
-
-def noise_image(path, w=64, h=48, seed=0):
-    rng = np.random.default_rng(seed)
-    write_image(path, rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
 
 
 def ring_cams(names, w=64, h=48):
@@ -59,29 +54,29 @@ def write_middlebury(path, cams):
 # --- matching images to cameras, input checks (no COLMAP run) ------------------------------------
 
 def test_images_are_matched_to_cameras_by_name_then_stem():
-    pairs, no_cam, no_img = sfm.match_images_to_cameras(
+    pairs, no_cam, no_img = known_cameras.match_images_to_cameras(
         ["a.png", "b.png", "c.jpg", "d.png", "e.png"], ["a.png", "b.jpg", "c", "x.png", "e.png"])
     assert pairs == {"a.png": "a.png", "b.png": "b.jpg", "c.jpg": "c", "e.png": "e.png"}
     assert no_cam == ["d.png"] and no_img == ["x.png"]
     # an exact match wins over a stem match; the other image of that stem gets no camera
-    pairs, no_cam, no_img = sfm.match_images_to_cameras(["a.png", "a.jpg"], ["a.png"])
+    pairs, no_cam, no_img = known_cameras.match_images_to_cameras(["a.png", "a.jpg"], ["a.png"])
     assert pairs == {"a.png": "a.png"} and no_cam == ["a.jpg"] and no_img == []
     # two images that both match one camera only by stem: ambiguous
     with pytest.raises(CiderError, match=r"a.jpg, a.png and cameras a match only by stem"):
-        sfm.match_images_to_cameras(["a.png", "a.jpg"], ["a"])
+        known_cameras.match_images_to_cameras(["a.png", "a.jpg"], ["a"])
     with pytest.raises(CiderError, match=r"cameras a.jpg, a.tif match only by stem"):
-        sfm.match_images_to_cameras(["a.png"], ["a.jpg", "a.tif"])
+        known_cameras.match_images_to_cameras(["a.png"], ["a.jpg", "a.tif"])
 
 
 def test_camera_file_formats(tmp_path):
     (tmp_path / "x_par.txt").write_text("0\n")
-    assert sfm.camera_file_format(tmp_path / "x_par.txt") == "middlebury"
-    assert sfm.camera_file_format(tmp_path) == "middlebury"
+    assert known_cameras.camera_file_format(tmp_path / "x_par.txt") == "middlebury"
+    assert known_cameras.camera_file_format(tmp_path) == "middlebury"
     write_strecha(tmp_path / "s", ring_cams(["0000.jpg"]))
-    assert sfm.camera_file_format(tmp_path / "s") == "strecha"
-    assert sfm.camera_file_format(tmp_path / "s" / "0000.jpg.camera") == "strecha"
-    assert sfm.camera_file_format(tmp_path / "cameras.npz") == "dtu"
-    assert sfm.camera_file_format(tmp_path / "s" / "sparse") == "colmap"
+    assert known_cameras.camera_file_format(tmp_path / "s") == "strecha"
+    assert known_cameras.camera_file_format(tmp_path / "s" / "0000.jpg.camera") == "strecha"
+    assert known_cameras.camera_file_format(tmp_path / "cameras.npz") == "dtu"
+    assert known_cameras.camera_file_format(tmp_path / "s" / "sparse") == "colmap"
 
 
 def test_too_few_images_with_a_camera_is_an_error_naming_the_camera_file(tmp_path, caplog):
@@ -127,7 +122,7 @@ def test_formats_without_sizes_take_the_images_size(tmp_path, caplog):
     cams = ring_cams(["v0.png", "v1.jpg", "v2.png", "w.png"])  # v1 by stem, w.png has no image
     par = tmp_path / "cams_par.txt"
     write_middlebury(par, cams)
-    known, no_cam, no_img = sfm.load_known_cameras(par, photos, names)
+    known, no_cam, no_img = known_cameras.load_known_cameras(par, photos, names)
     assert sorted(known) == ["v0.png", "v1.png", "v2.png"] and no_cam == ["v3.png"] and no_img == ["w.png"]
     for name, c in zip(sorted(known), cams[:3]):
         k = known[name]
@@ -140,29 +135,24 @@ def test_formats_without_sizes_take_the_images_size(tmp_path, caplog):
 
 # --- a real run: six views of templeSparseRing with their GT cameras -------------------------------
 
-def ring_longitudes():
-    lon = {}
-    for ln in (TEMPLE / "templeSR_ang.txt").read_text().splitlines():
-        w = ln.split()
-        if len(w) == 3:
-            lon[w[2]] = float(w[1])
-    return lon
+def axis_angle(a: Camera, b: Camera) -> float:
+    """Degrees between two cameras' optical axes (on the temple's ring: their longitude gap)."""
+    return float(np.degrees(np.arccos(np.clip(a.R[2] @ b.R[2], -1, 1))))
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not TEMPLE.is_dir(), reason="../shared/data/templeSparseRing is missing")
 def test_known_cameras_on_temple(tmp_path):
     # six neighbouring views of the ring (about 23 degrees apart), 640x480
     names = [f"templeSR{i:04d}.png" for i in range(6, 12)]
     photos = tmp_path / "photos"
     photos.mkdir()
     for n in names + ["templeSR0001.png"]:  # 0001 gets no camera: reported and skipped
-        shutil.copy(TEMPLE / n, photos / n)
-    lines = {ln.split()[0]: ln for ln in (TEMPLE / "templeSR_par.txt").read_text().splitlines()[1:] if ln.strip()}
+        shutil.copy(EXAMPLE / n, photos / n)
+    lines = {ln.split()[0]: ln for ln in PAR.read_text().splitlines()[1:] if ln.strip()}
     par = tmp_path / "cams_par.txt"
     listed = names + ["templeSR0002.png"]  # 0002 has no image
     par.write_text(f"{len(listed)}\n" + "".join(lines[n] + "\n" for n in listed))
-    gt = read_gt_cameras(TEMPLE / "templeSR_par.txt")
+    gt = read_gt_cameras(PAR)
     out = tmp_path / "ws"
 
     s = sfm.main(photos, out, cameras=par, num_threads=1, progress=False)
@@ -184,7 +174,7 @@ def test_known_cameras_on_temple(tmp_path):
             np.testing.assert_allclose(c.R, g.R, rtol=0, atol=1e-9)
             np.testing.assert_allclose(c.t, g.t, rtol=0, atol=1e-9)
             assert (c.width, c.height) == (640, 480)
-        assert v.image_path.read_bytes() == (TEMPLE / v.name).read_bytes()  # copied as it is
+        assert v.image_path.read_bytes() == (EXAMPLE / v.name).read_bytes()  # copied as it is
     assert (out / "sfm" / "database.db").is_file()
 
     # the points lie on the temple
@@ -196,13 +186,12 @@ def test_known_cameras_on_temple(tmp_path):
 
     # every view's depth range holds the whole box, and its best source is a ring neighbour
     corners = np.array([[x, y, z] for x in BOX[:, 0] for y in BOX[:, 1] for z in BOX[:, 2]])
-    lon = ring_longitudes()
     for v in views:
         dmin, dmax = v.camera.depth_range
         z = v.camera.world_to_camera(corners)[:, 2]
         assert dmin <= z.min() and z.max() <= dmax, (v.name, (dmin, dmax), (z.min(), z.max()))
         best = views[v.sources[0][0]].name
-        gap = abs((lon[best] - lon[v.name] + 180) % 360 - 180)
+        gap = axis_angle(gt[best], gt[v.name])
         assert gap < 30, (v.name, best, gap)  # neighbours are 23 degrees apart, the next 46
 
     # resume: the same inputs skip, also after rewriting the camera file unchanged

@@ -1,0 +1,242 @@
+"""SfM's three ways into a workspace, each one function returning a :class:`Mode`.
+
+A mode reads its inputs and says, before any work, what its result depends on (``settings``
+and ``inputs``: what the record compares) and how to make it (``reconstruct(run_dir, times)``,
+which returns a :class:`Reconstructed`: a pinhole model and its images).  So the stage checks
+its record once and writes its workspace once, whatever the mode:
+
+* :func:`full_sfm`: the usable photos, SIFT features, matching, mapping, the largest model
+  undistorted to PINHOLE;
+* :func:`with_known_cameras` (``--cameras``): calibrated cameras, points by triangulation;
+* :func:`import_colmap_model` (``--from-colmap``): an existing model, undistorted if needed.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from ..io import colmap as colmap_io
+from ..utils import CiderError, file_fingerprint, import_pycolmap
+from .colmap_steps import (auto_matcher, extract_features, map_images, match_features, model_stats,
+                           pick_largest, reported_as, undistort, write_other_models)
+from .known_cameras import (TRIANGULATION, camera_inputs, cameras_hash, load_known_cameras,
+                            triangulate_known)
+from .photos import MIN_REGISTERED, check_single_camera, list_images, prepare_photos
+
+logger = logging.getLogger("cider")
+
+
+@dataclass
+class Reconstructed:
+    """What a mode made: the pinhole model the workspace is written from, and what it found."""
+
+    model: colmap_io.SparseModel  # PINHOLE cameras (no distortion), points, visibility, names
+    image_paths: list[Path]  # the image of each of model.names, at its camera's size
+    stats: dict  # model_stats of the model kept
+    unregistered: list[str]  # photos without a pose (or, with known cameras, without a camera)
+    skipped_images: list[dict] = field(default_factory=list)  # photos COLMAP could not read
+    other_models: list[dict] = field(default_factory=list)  # model_stats of the models not kept
+    move_images: bool = False  # the images are this run's own copies: moved into the workspace
+    keep_intermediates: bool = True  # keep the run's database.db and models/ in OUT/sfm
+    write_other_models: Callable[[Path], None] | None = None  # writes (or removes) OUT/other_models
+
+
+@dataclass
+class Mode:
+    """A way into a workspace: what its result depends on, and how to make it."""
+
+    settings: dict  # the mode's settings, for the record
+    inputs: dict  # fingerprints of the files it reads, for the record
+    images_found: int  # image files found (usable or not)
+    reconstruct: Callable[[Path, dict], Reconstructed]  # (run folder, stage times) -> result
+    skipped_images: list[dict] = field(default_factory=list)  # unusable photos: name, reason
+    cameras_unmatched: list[str] = field(default_factory=list)  # known cameras without a photo
+
+
+@contextlib.contextmanager
+def timed(times: dict, key: str):
+    """``times[key]``: the seconds the block took."""
+    t = time.perf_counter()
+    yield
+    times[key] = time.perf_counter() - t
+
+
+# --- full SfM --------------------------------------------------------------------------------------
+
+def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, camera_model: str,
+             single_camera: bool, all_models: bool, num_threads: int, progress: bool,
+             num_sources: int, min_points_per_view: int) -> Mode:
+    """SfM on the photos of ``image_dir`` with the resolved preset ``cfg`` (``matcher``: the
+    one chosen explicitly, else None: see :func:`.colmap_steps.auto_matcher`).
+
+    Its run writes ``RUN/database.db`` and ``RUN/models/N``, keeps the model with most
+    registered images (an error below :data:`.photos.MIN_REGISTERED`) and undistorts it; the
+    other models are reported, and with ``all_models`` written as workspaces of their own.
+    """
+    names, skipped = list_images(image_dir)
+    cfg = auto_matcher(cfg, len(names), matcher)
+    settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,
+                "single_camera": bool(single_camera)}
+    if all_models:
+        settings["all_models"] = True
+
+    def reconstruct(run_dir: Path, times: dict) -> Reconstructed:
+        database = run_dir / "database.db"
+        photos = run_dir / "photos"  # what COLMAP reads: upright 8-bit RGB, same names
+        if single_camera:
+            check_single_camera(image_dir, names)
+        prepare_photos(image_dir, photos, names)
+        logger.info("sfm: extracting features from %d images", len(names))
+        with timed(times, "extract"), reported_as(f"{image_dir}: feature extraction"):
+            extract_features(database, photos, names, cfg["features"], camera_model, single_camera, num_threads)
+        in_db, unreadable = _images_read_by_colmap(database, image_dir, names)
+        logger.info("sfm: matching (%s)", cfg["matching"]["matcher"])
+        with timed(times, "match"), reported_as(f"{database}: feature matching"):
+            match_features(database, cfg["matching"], num_threads)
+        logger.info("sfm: %s mapping", mapper)
+        with timed(times, "map"), reported_as(f"{image_dir}: {mapper} mapping"):
+            recs = map_images(database, photos, run_dir / "models", mapper, cfg["mapping"],
+                              num_threads, len(in_db), progress)
+        best, stats, others = _keep_largest(recs, image_dir, len(names))
+        unregistered = _unregistered(recs[best], names, in_db)
+        with timed(times, "undistort"):
+            model, paths = undistort(_model_dir(run_dir, recs, best), photos, run_dir / "undistorted", num_threads)
+        return Reconstructed(
+            model, paths, stats, unregistered, skipped_images=unreadable, other_models=others,
+            move_images=True,
+            write_other_models=lambda out: write_other_models(
+                out, run_dir, recs if all_models else {}, others, photos, num_threads, num_sources,
+                min_points_per_view))
+
+    return Mode(settings, _image_inputs(image_dir, names), len(names) + len(skipped), reconstruct,
+                skipped_images=skipped)
+
+
+def _images_read_by_colmap(database: Path, image_dir: Path, names: list[str]) -> tuple[set[str], list[dict]]:
+    """The names in COLMAP's database, and a warned ``{'name', 'reason'}`` for each photo not in it."""
+    pycolmap = import_pycolmap()
+
+    db = pycolmap.Database.open(database)
+    try:
+        in_db = {im.name for im in db.read_all_images()}
+    finally:
+        db.close()
+    unreadable = []
+    for s in names:
+        if s not in in_db:
+            logger.warning("skipping %s: COLMAP could not read it", image_dir / s)
+            unreadable.append({"name": s, "reason": f"{image_dir / s}: COLMAP could not read it"})
+    return in_db, unreadable
+
+
+def _keep_largest(recs: dict, image_dir: Path, num_images: int) -> tuple[int, dict, list[dict]]:
+    """:func:`.colmap_steps.pick_largest`, the other models warned about; an error when there is
+    no model or the largest has too few images."""
+    if not recs:
+        raise CiderError(f"{image_dir}: SfM found no model (the photos may not overlap enough, "
+                         "or lack texture); try more photos, the 'high' preset or the exhaustive matcher")
+    best, stats, others = pick_largest(recs)
+    for m in others:
+        logger.warning("sfm: also found model %d with %d images (%d points); keeping model %d "
+                       "with %d images", m["index"], m["registered"], m["points"], best, stats["registered"])
+    if stats["registered"] < MIN_REGISTERED:
+        raise CiderError(f"{image_dir}: SfM registered only {stats['registered']} of "
+                         f"{num_images} images (need {MIN_REGISTERED}); the photos may not "
+                         "overlap enough: try more photos or the 'high' preset")
+    return best, stats, others
+
+
+def _unregistered(rec, names: list[str], in_db: set[str]) -> list[str]:
+    """The photos COLMAP read that the model ``rec`` did not register (warned about)."""
+    registered = {im.name for im in rec.images.values() if im.has_pose}
+    unregistered = [s for s in names if s in in_db and s not in registered]
+    if unregistered:
+        logger.warning("sfm: %d image(s) not registered: %s", len(unregistered),
+                       ", ".join(unregistered[:10]) + (" ..." if len(unregistered) > 10 else ""))
+    return unregistered
+
+
+def _model_dir(run_dir: Path, recs: dict, index: int) -> Path:
+    """``RUN/models/INDEX``, where pycolmap writes model ``index`` (written here if it did not)."""
+    d = run_dir / "models" / str(index)
+    if not (d / "images.bin").is_file():
+        d.mkdir(parents=True, exist_ok=True)
+        recs[index].write(str(d))
+    return d
+
+
+# --- known cameras ---------------------------------------------------------------------------------
+
+def with_known_cameras(image_dir: Path, cameras: Path, cfg: dict, matcher: str | None, *,
+                       num_threads: int) -> Mode:
+    """The photos of ``image_dir`` with the calibrated cameras of ``cameras`` (see
+    :mod:`.known_cameras`): photos without a camera are reported and skipped, the others are
+    given to COLMAP at their size, and its run triangulates ``RUN/models/0`` with the cameras
+    held fixed."""
+    photos_found, skipped = list_images(image_dir)
+    known, no_camera, cameras_unmatched = load_known_cameras(cameras, image_dir, photos_found)
+    names = sorted(known)
+    cfg = auto_matcher(cfg, len(names), matcher)
+    inputs = _image_inputs(image_dir, names)
+    inputs.update(camera_inputs(cameras))
+    settings = {"mode": "cameras", "cameras_from": str(cameras.resolve()),
+                "cameras_hash": cameras_hash(known), "features": cfg["features"],
+                "matching": cfg["matching"], "triangulation": TRIANGULATION,
+                "random_seed": cfg["mapping"].get("random_seed", -1)}
+
+    def reconstruct(run_dir: Path, times: dict) -> Reconstructed:
+        photos = run_dir / "photos"
+        prepare_photos(image_dir, photos, names, max_side=None)  # sizes fixed by the cameras
+        model, rec, unreadable = triangulate_known(run_dir, image_dir, known, cfg, num_threads, times,
+                                                   colmap_dir=photos)
+        stats = model_stats(0, rec)
+        logger.info("sfm: %d points triangulated (mean reprojection error %.2f px)",
+                    stats["points"], stats["mean_reprojection_error"])
+        return Reconstructed(model, [photos / s for s in model.names], stats, no_camera,
+                             skipped_images=unreadable)
+
+    return Mode(settings, inputs, len(photos_found) + len(skipped), reconstruct,
+                skipped_images=skipped, cameras_unmatched=cameras_unmatched)
+
+
+# --- an imported COLMAP model ----------------------------------------------------------------------
+
+def import_colmap_model(image_dir: Path, model_dir: Path, *, num_threads: int) -> Mode:
+    """The posed images of the COLMAP model ``model_dir`` (names relative to ``image_dir``):
+    undistorted to PINHOLE when its cameras have distortion, else used as they are.  Nothing
+    is kept in ``OUT/sfm``."""
+    rec = colmap_io.load_reconstruction(model_dir)
+    names = sorted(im.name for im in rec.images.values() if im.has_pose)
+    if len(names) < MIN_REGISTERED:
+        raise CiderError(f"{model_dir}: the model has {len(names)} registered image(s); "
+                         f"need at least {MIN_REGISTERED}")
+    missing = [s for s in names if not (image_dir / s).is_file()]
+    if missing:
+        raise CiderError(f"{image_dir / missing[0]}: image of the COLMAP model is missing "
+                         f"({len(missing)} of {len(names)} missing; pass the folder the model's "
+                         "image names are relative to)")
+    inputs = _image_inputs(image_dir, names)
+    inputs.update({f"model/{p.name}": file_fingerprint(p) for p in sorted(model_dir.iterdir())
+                   if p.is_file() and p.suffix in (".bin", ".txt")})
+
+    def reconstruct(run_dir: Path, times: dict) -> Reconstructed:
+        with timed(times, "undistort"):
+            if colmap_io.needs_undistortion(rec):
+                logger.info("sfm: undistorting the COLMAP model %s to PINHOLE", model_dir)
+                model, paths = undistort(model_dir, image_dir, run_dir / "undistorted", num_threads)
+            else:
+                model = colmap_io.reconstruction_to_model(rec, source=str(model_dir))
+                paths = [image_dir / s for s in model.names]
+        unregistered = sorted(im.name for im in rec.images.values() if not im.has_pose)
+        return Reconstructed(model, paths, model_stats(0, rec), unregistered, keep_intermediates=False)
+
+    return Mode({"mode": "colmap"}, inputs, len(rec.images), reconstruct)
+
+
+def _image_inputs(image_dir: Path, names: list[str]) -> dict[str, str]:
+    """``{name: fingerprint}`` of the photos ``names`` (for the record's inputs)."""
+    return {s: file_fingerprint(image_dir / s) for s in names}

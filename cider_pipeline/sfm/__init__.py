@@ -55,6 +55,8 @@ from .modes import Mode, Reconstructed, full_sfm, import_colmap_model, with_know
 from .photos import list_images, prepare_photos
 from .workspace_writer import STAGE, replace_outputs, workspace_complete, write_workspace_from_cameras
 
+# the stage and the names other code reaches through ``sfm.``: its presets, the photo listing
+# and normalising every stage relies on, the workspace writer
 __all__ = ["main", "confs", "resolve_conf", "list_images", "prepare_photos", "write_workspace_from_cameras"]
 
 logger = logging.getLogger("cider")
@@ -110,8 +112,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                         camera_model=camera_model, single_camera=single_camera, all_models=all_models,
                         num_threads=num_threads, progress=progress, num_sources=num_sources,
                         min_points_per_view=min_points_per_view)
-    settings = _jsonable({**mode.settings, "min_points_per_view": int(min_points_per_view),
-                          "num_sources": int(num_sources)})
+    settings = _jsonable({**mode.settings,  # and the writer's, the same in every mode
+                          "min_points_per_view": int(min_points_per_view), "num_sources": int(num_sources)})
     times = {"inputs": time.perf_counter() - t}
 
     with stage.running(out):
@@ -140,7 +142,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
 def check_options(image_dir: Path, out: Path, *, from_colmap, cameras, mapper: str, camera_model: str) -> None:
     """One-line errors for options that contradict each other or that pycolmap does not know,
     before anything is read."""
-    pycolmap = import_pycolmap()
+    pycolmap = import_pycolmap()  # on use, and through import_pycolmap: see .colmap_steps
 
     if cameras is not None and from_colmap is not None:
         raise CiderError("give known cameras or a COLMAP model to import, not both")
@@ -181,8 +183,8 @@ def write_results(out: Path, run_dir: Path, result: Reconstructed, times: dict, 
                                          num_sources=num_sources, min_points_per_view=min_points_per_view,
                                          move_images=result.move_images)
     times["write"] = time.perf_counter() - t
-    if result.write_other_models is not None:
-        result.write_other_models(out)
+    if result.write_others is not None:
+        result.write_others(out)
     if result.keep_intermediates:
         replace_outputs(run_dir, out / SFM, ["database.db", "models"])
     return views

@@ -9,6 +9,9 @@ its record once and writes its workspace once, whatever the mode:
   undistorted to PINHOLE;
 * :func:`with_known_cameras` (``--cameras``): calibrated cameras, points by triangulation;
 * :func:`import_colmap_model` (``--from-colmap``): an existing model, undistorted if needed.
+
+pycolmap is imported through :func:`~cider_pipeline.utils.import_pycolmap` where it runs (the
+reason is in :mod:`.colmap_steps`).
 """
 from __future__ import annotations
 
@@ -42,7 +45,7 @@ class Reconstructed:
     other_models: list[dict] = field(default_factory=list)  # model_stats of the models not kept
     move_images: bool = False  # the images are this run's own copies: moved into the workspace
     keep_intermediates: bool = True  # keep the run's database.db and models/ in OUT/sfm
-    write_other_models: Callable[[Path], None] | None = None  # writes (or removes) OUT/other_models
+    write_others: Callable[[Path], None] | None = None  # writes (or removes) OUT/other_models
 
 
 @dataclass
@@ -108,7 +111,7 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
         return Reconstructed(
             model, paths, stats, unregistered, skipped_images=unreadable, other_models=others,
             move_images=True,
-            write_other_models=lambda out: write_other_models(
+            write_others=lambda out: write_other_models(
                 out, run_dir, recs if all_models else {}, others, photos, num_threads, num_sources,
                 min_points_per_view))
 

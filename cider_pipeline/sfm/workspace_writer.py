@@ -49,7 +49,7 @@ def write_workspace_from_cameras(out_dir, image_paths, cameras: list[Camera], po
     points in front of it or shares no points with any other accepted view.  Outputs are built
     in a staging folder and then replace the previous ones.  Returns a summary: ``view_names``
     (names), ``accepted`` (indices), ``rejected`` (index, name, reason), ``pairs``,
-    ``depth_ranges``.
+    ``depth_ranges`` and ``num_points``.
     """
     out = Path(out_dir)
     image_paths = [Path(p) for p in image_paths]

@@ -128,7 +128,8 @@ def fine_tune(root: Path, c: dict, *, checkpoint, seed: int, device: str, overwr
     state_path = adir / "state.pt"
     stage = Stage(root, "adapt", settings, overwrite=overwrite)
     record = stage.up_to_date(key=key, done=True,
-                              check=lambda r: r.get("result", {}).get("kept_original") or out_path.exists())
+                              check=lambda r: (r.get("result", {}).get("kept_original") or out_path.exists())
+                              and not stage.damaged(r.get("outputs")))
     if record:
         return {**record["result"], "skipped": True}
 
@@ -261,7 +262,8 @@ def fine_tune(root: Path, c: dict, *, checkpoint, seed: int, device: str, overwr
                          "workspace": str(root)})
     elif out_path.exists():  # earlier adapted weights of other settings: keep them aside, unused
         out_path.replace(out_path.with_name("cider.previous.pt"))
-    stage.write_record(key=key, settings=settings, done=True, result=result)
+    stage.write_record(key=key, settings=settings, done=True, result=result,
+                       outputs=stage.fingerprints([out_path]) if improved else {})
     if state_path.exists():
         state_path.unlink()
     return result

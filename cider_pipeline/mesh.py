@@ -36,7 +36,7 @@ from tqdm import tqdm
 from . import workspace as ws
 from .io.gltf import write_glb
 from .io.ply import read_ply
-from .stage import Stage, resolve_preset, running
+from .stage import Stage, require_intact, resolve_preset, running
 from .utils import CiderError, atomic_path, file_fingerprint
 
 logger = logging.getLogger("cider")
@@ -78,8 +78,10 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
     with running(root, create=False):
         if not cloud_path.is_file():
             raise CiderError(f"no fused cloud {cloud_path}; run 'cider fuse' first")
+        require_intact(root, "fuse", [cloud_path])
         stage = Stage(root, "mesh", settings, {"fused": file_fingerprint(cloud_path)}, overwrite=overwrite)
-        record = stage.up_to_date(outputs=[output], check=lambda r: r.get("output") == output.name)
+        record = stage.up_to_date(outputs=[output], check=lambda r: r.get("output") == output.name
+                                  and not stage.damaged(r.get("outputs")))
         if record is not None:
             return {**_summary(root, record), "skipped": True}
 
@@ -95,6 +97,7 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
             write_mesh(output, mesh)
             steps.update()
         stage.write_record(settings=settings, inputs=stage.inputs, output=output.name,
+                           outputs=stage.fingerprints([output]),
                            num_points=int(len(points)), num_vertices=len(mesh.vertices),
                            num_triangles=len(mesh.triangles), time_s=round(time.time() - t0, 2))
         return {**_summary(root, stage.record), "skipped": False}

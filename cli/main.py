@@ -352,7 +352,7 @@ def mesh(out, mesh_preset, fmt, overwrite, **kw):
     lowest-density vertices, what lies outside the cloud's box and what is far from every
     point are removed, so holes stay open. Vertex colours from the nearest points.
     """
-    with workspace_lock(out, create=False):
+    with running(out, create=False):
         _report_mesh(_run_mesh(out, overwrite, mesh_preset, format=fmt, **kw))
 
 

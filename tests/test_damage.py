@@ -69,3 +69,33 @@ def test_a_damaged_record_redoes_its_stage(fused, stage, how):
     assert code == 0 and "up to date" not in out.replace("0 up to date", "")
     assert ws.depth_paths(fused, 0)["depth"].read_bytes() == depth0 and (fused / ws.FUSED).read_bytes() == ply
     assert ws.read_record(fused, stage) is not None
+
+
+@pytest.mark.parametrize("how", ["truncated", "zeroed", "deleted", "replaced"])
+def test_a_damaged_sfm_output_is_found_and_the_workspace_written_again(tmp_path, how):
+    from cider_pipeline import sfm
+    from cider_pipeline.io import mvsnet
+
+    from conftest import ring_scene, write_pinhole_model
+
+    cams, points, vis = ring_scene()
+    write_pinhole_model(tmp_path / "model", tmp_path / "photos", cams, points, vis)
+    out = tmp_path / "ws"
+    assert sfm.main(tmp_path / "photos", out, from_colmap=tmp_path / "model", progress=False)["skipped"] is False
+    target, other = out / "cams" / mvsnet.cam_filename(2), out / "cams" / mvsnet.cam_filename(3)
+    original = target.read_bytes()
+    assert sfm.main(tmp_path / "photos", out, from_colmap=tmp_path / "model", progress=False)["skipped"] is True
+    _damage(target, other, how)
+    code, text = run("check", out)
+    assert code == 1 and f"cams/{target.name}" in text
+    assert sfm.main(tmp_path / "photos", out, from_colmap=tmp_path / "model", progress=False)["skipped"] is False
+    assert target.read_bytes() == original and run("check", out)[0] == 0
+
+
+def test_mesh_names_a_damaged_cloud_and_the_stage_to_rerun(fused):
+    ply = fused / ws.FUSED
+    ply.write_bytes(ply.read_bytes()[:-12])
+    code, out = run("mesh", fused)
+    assert code == 1
+    line = one_line_error(out)
+    assert "fused.ply" in line and "truncated" in line and f"rerun 'cider fuse {fused}'" in line

@@ -53,7 +53,8 @@ from ..workspace import IMAGES, SFM
 from .colmap_steps import colmap_log, confs, resolve_conf
 from .modes import Mode, Reconstructed, full_sfm, import_colmap_model, with_known_cameras
 from .photos import list_images, prepare_photos
-from .workspace_writer import STAGE, replace_outputs, workspace_complete, write_workspace_from_cameras
+from .workspace_writer import (STAGE, replace_outputs, workspace_complete, workspace_files,
+                               write_workspace_from_cameras)
 
 # the stage and the names other code reaches through ``sfm.``: its presets, the photo listing
 # and normalising every stage relies on, the workspace writer
@@ -118,7 +119,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
 
     with stage.running(out):
         run = stage.Stage(out, STAGE, settings=settings, inputs=mode.inputs, overwrite=overwrite)
-        done = run.up_to_date(check=lambda record: workspace_complete(out, record.get("summary", {})))
+        done = run.up_to_date(check=lambda record: workspace_complete(out, record.get("summary", {}))
+                              and not run.damaged(record.get("outputs")))
         if done:
             return {**done["summary"], "skipped": True}
         with run_folder(out) as run_dir:
@@ -130,7 +132,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
         summary = summarise(image_dir, out, mode, result, views, times, from_colmap=from_colmap,
                             cameras=cameras)
         run.write_record(settings=settings, settings_hash=settings_hash(settings), inputs=mode.inputs,
-                         summary=summary)
+                         summary=summary, outputs=run.fingerprints(workspace_files(out, summary)))
     logger.info("sfm: %d of %d images registered, %d views accepted, %d points -> %s (%.1f s)",
                 summary["registered"], summary["images"], summary["views"], summary["num_points"],
                 out, times["total"])

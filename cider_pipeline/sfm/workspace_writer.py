@@ -171,11 +171,15 @@ def workspace_complete(out: Path, summary: dict) -> bool:
     """Whether every output of the recorded ``summary`` (its views' images, cam files, the
     sparse model, ``pair.txt``, ``image_names.txt`` naming the same views) is in ``out``."""
     views = summary.get("view_names") or []
-    if not views:
-        return False
-    needed = [out / SPARSE / f"{f}.bin" for f in colmap_io.MODEL_FILES] + [out / PAIR, out / NAMES]
-    needed += [out / IMAGES / name for name in views]
-    needed += [out / CAMS / mvsnet.cam_filename(i) for i in summary.get("accepted", [])]
-    if not all(p.exists() for p in needed):
+    if not views or not all(p.exists() for p in workspace_files(out, summary)):
         return False
     return [ln for ln in (out / NAMES).read_text().splitlines() if ln.strip()] == views
+
+
+def workspace_files(out: Path, summary: dict) -> list[Path]:
+    """The files of the workspace that the SfM ``summary`` describes: the sparse model,
+    ``pair.txt``, ``image_names.txt``, its views' images and cam files."""
+    needed = [out / SPARSE / f"{f}.bin" for f in colmap_io.MODEL_FILES] + [out / PAIR, out / NAMES]
+    needed += [out / IMAGES / name for name in summary.get("view_names") or []]
+    needed += [out / CAMS / mvsnet.cam_filename(i) for i in summary.get("accepted", [])]
+    return needed

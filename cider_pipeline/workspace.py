@@ -25,7 +25,8 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       adapt/log.jsonl             the adaptation's log (adapt/state.pt while it runs: resume)
       sfm/                        SfM intermediates: database.db, models/ (and .run-* while it runs)
       other_models/N/             with `cider sfm --all-models`: each other disconnected model, a workspace
-      records/STAGE.json          each stage's settings and input fingerprints (resume and staleness)
+      records/STAGE.json          each stage's settings, input fingerprints and the size and content
+                                  hash of each file it wrote (resume, staleness, damage: stage.py)
 
 A plain MVSNet folder (``images/00000000.jpg``, ``cams/``, ``pair.txt``, e.g. preprocessed
 DTU) is read the same way: without ``image_names.txt``, view N is the N-th image of

@@ -1,19 +1,43 @@
-"""Shared fixtures: paths to the real data beside the repo, a tiny workspace made here, and
-small synthetic scenes (ring cameras, a COLMAP model of them)."""
+"""Shared fixtures and helpers: the bundled example, the optional benchmark sets beside the repo,
+small synthetic scenes (ring cameras, a COLMAP model of them) and workspaces made here, and the
+CLI run in-process.
+
+Every test that needs real photos of the temple reads ``examples/templeSparseRing`` (in the
+repo).  The other benchmark sets (dtu_scan37, fountain-P11, dinoSparseRing, kermit, sacre_coeur)
+are not shipped: they are read from ``../shared/data`` beside the repo, or from the folder named by
+the environment variable ``CIDER_SHARED_DATA``, and a test that needs one skips, naming the folder
+it did not find (:func:`shared_data`).
+"""
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from cider_pipeline.geometry import Camera, look_at
 from cider_pipeline.io import colmap as colmap_io
 from cider_pipeline.io.images import write_image
 from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
+from cli.main import cli
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
-EXAMPLE = REPO / "examples" / "templeSparseRing" / "images"
+EXAMPLE_ROOT = REPO / "examples" / "templeSparseRing"  # images/ and the GT cameras templeSR_par.txt
+EXAMPLE = EXAMPLE_ROOT / "images"
+SHARED_DATA = Path(os.environ.get("CIDER_SHARED_DATA") or REPO.parent / "shared" / "data")
 
+
+def shared_data(name: str) -> Path:
+    """The folder ``SHARED_DATA / name`` (e.g. ``"dtu_scan37"``, ``"kermit"``); the test is
+    skipped, naming the folder, where it is missing."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"needs the benchmark folder {path} (not found; set CIDER_SHARED_DATA to the "
+                    "folder holding it)")
+    return path
+
+
+# --- scenes and workspaces ----------------------------------------------------------------------
 
 def ring_cameras(n=6, radius=2.0, width=64, height=48, f=60.0, height_z=0.5):
     cams = []
@@ -86,12 +110,10 @@ def tiny_workspace(tmp_path):
     return noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
 
 
+# --- the CLI ------------------------------------------------------------------------------------
+
 def run(*args):
     """Invoke the CLI in-process: (exit code, output)."""
-    from click.testing import CliRunner
-
-    from cli.main import cli
-
     r = CliRunner().invoke(cli, [str(a) for a in args])
     return r.exit_code, r.output
 

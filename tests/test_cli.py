@@ -5,23 +5,15 @@ import subprocess
 import sys
 
 import pytest
-from click.testing import CliRunner
+import torch
 
-from cli.main import cli
+from cider_pipeline.io.images import write_image
+from cider_pipeline.io.ply import read_ply
+from cider_pipeline.model import CIDER, PRESETS
+from cider_pipeline.model.checkpoint import save_checkpoint
+from cider_pipeline.train.synthetic import SceneConfig, generate_scene
 
-from conftest import EXAMPLE
-
-
-def run(*args):
-    r = CliRunner().invoke(cli, [str(a) for a in args])
-    return r.exit_code, r.output
-
-
-def one_line_error(out):
-    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, out
-    assert "Traceback" not in out
-    return lines[0]
+from conftest import EXAMPLE, one_line_error, run
 
 
 def test_missing_photo_folder(tmp_path):
@@ -58,7 +50,8 @@ def test_corrupt_images_leave_too_few(tmp_path):
     (p / "empty.jpg").write_bytes(b"")
     code, out = run("sfm", p, tmp_path / "out")
     assert code == 1
-    one_line_error(out)
+    assert "only 2 usable image(s) of 4" in one_line_error(out)
+    assert not (tmp_path / "out" / "sparse").exists()
 
 
 def test_depth_on_a_folder_that_is_not_a_workspace(tmp_path):
@@ -86,16 +79,12 @@ def test_checkpoint_that_is_not_one(tiny_workspace, tmp_path, content):
     bad.write_bytes(content)
     code, out = run("depth", tiny_workspace, "--checkpoint", bad, "--max-size", 64, "--num-depths", 8)
     assert code == 1
-    assert "bad.pt" in one_line_error(out)
-    assert not list((tiny_workspace / "depth").glob("*.pfm")) if (tiny_workspace / "depth").exists() else True
+    line = one_line_error(out)
+    assert "bad.pt: not a torch checkpoint file" in line
+    assert not list(tiny_workspace.glob("depth/*.pfm"))  # refused before any view is computed
 
 
 def test_checkpoint_of_another_network(tiny_workspace, tmp_path):
-    import torch
-
-    from cider_pipeline.model import CIDER, PRESETS
-    from cider_pipeline.model.checkpoint import save_checkpoint
-
     ck = tmp_path / "base.pt"
     save_checkpoint(ck, CIDER(PRESETS["base"]), PRESETS["base"], {})
     sd = torch.load(ck, weights_only=True)
@@ -103,19 +92,22 @@ def test_checkpoint_of_another_network(tiny_workspace, tmp_path):
     torch.save(sd, ck)
     code, out = run("depth", tiny_workspace, "--checkpoint", ck, "--max-size", 64, "--num-depths", 8)
     assert code == 1
-    assert "base.pt" in one_line_error(out)
+    line = one_line_error(out)
+    assert "base.pt: state dict does not fit the" in line and "shape mismatch" in line
+    assert not list(tiny_workspace.glob("depth/*.pfm"))
 
 
 def test_missing_checkpoint_file(tiny_workspace, tmp_path):
     code, out = run("depth", tiny_workspace, "--checkpoint", tmp_path / "none.pt")
     assert code == 1
-    assert "none.pt" in one_line_error(out)
+    assert "none.pt: checkpoint file not found" in one_line_error(out)
 
 
-def test_bad_option_values(tiny_workspace):
+def test_too_few_views_is_refused(tiny_workspace):
     code, out = run("depth", tiny_workspace, "--num-views", 1)
     assert code == 1
-    assert "--num-views" in one_line_error(out)
+    assert "--num-views must be at least 2" in one_line_error(out)
+    assert not (tiny_workspace / "depth").exists()
 
 
 def test_depth_then_fuse_on_tiny_workspace_and_resume(tiny_workspace):
@@ -131,18 +123,25 @@ def test_depth_then_fuse_on_tiny_workspace_and_resume(tiny_workspace):
     # a changed setting recomputes
     code, out = run("depth", tiny_workspace, "--max-size", 64, "--num-depths", 12, "--num-views", 3)
     assert code == 0 and "6 views computed" in out, out
-    code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2)
+    fuse_args = ["fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2]
+    code, out = run(*fuse_args)
     assert code == 0, out
-    assert (tiny_workspace / "fused.ply").exists()
-    first = (tiny_workspace / "fused.ply").read_bytes()
-    # the normal check: a bad angle is a one-line error that leaves the cloud alone; a good one refuses it
-    code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2, "--max-normal-error", -3)
-    assert code != 0 and "max_normal_error must be an angle" in out and "Traceback" not in out
-    assert (tiny_workspace / "fused.ply").read_bytes() == first
-    mtime = (tiny_workspace / "fused.ply").stat().st_mtime_ns
-    code, out = run("fuse", tiny_workspace, "--min-confidence", 0.0, "--min-views", 2, "--fuse-preset", "normals")
+    ply = tiny_workspace / "fused.ply"
+    pts, _, _ = read_ply(ply)
+    assert len(pts) > 0 and f"fuse: {len(pts)} points written to {ply}" in out, out
+    first, mtime = ply.read_bytes(), ply.stat().st_mtime_ns
+    # the same settings again: up to date, the cloud is not rewritten
+    code, out = run(*fuse_args)
     assert code == 0, out
-    assert (tiny_workspace / "fused.ply").stat().st_mtime_ns != mtime  # fused again, not skipped
+    assert ply.stat().st_mtime_ns == mtime
+    # a bad normal angle is a one-line error that leaves the cloud alone
+    code, out = run(*fuse_args, "--max-normal-error", -3)
+    assert code == 1 and "max_normal_error must be an angle" in one_line_error(out)
+    assert ply.read_bytes() == first
+    # a changed fusion setting (the normals preset) fuses again
+    code, out = run(*fuse_args, "--fuse-preset", "normals")
+    assert code == 0, out
+    assert ply.stat().st_mtime_ns != mtime
 
 
 def test_console_script_reports_errors_without_traceback(tmp_path):
@@ -152,25 +151,22 @@ def test_console_script_reports_errors_without_traceback(tmp_path):
     r = subprocess.run([exe, "sfm", str(tmp_path / "missing"), str(tmp_path / "o")],
                        capture_output=True, text=True)
     assert r.returncode == 1
-    assert r.stderr.startswith("error:") and "Traceback" not in r.stderr
+    assert r.stderr.startswith("error:") and "does not exist" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.slow
 def test_sfm_that_registers_too_few_images(tmp_path):
-    from conftest import SHARED_DATA
-
-    if not (SHARED_DATA / "kermit").is_dir():
-        pytest.skip("shared data not available")
     p = tmp_path / "p"
     p.mkdir()
-    # three photos of three different scenes: nothing to match
+    # three photos of three different scenes (the temple, two rendered rooms): nothing to match
     shutil.copy(EXAMPLE / "templeSR0001.png", p / "a.png")
-    shutil.copy(SHARED_DATA / "kermit" / "kermit000.jpg", p / "b.jpg")
-    shutil.copy(SHARED_DATA / "dinoSparseRing" / "dinoSR0001.png", p / "c.png")
+    for name, seed in (("b.png", 1), ("c.png", 2)):
+        write_image(p / name, generate_scene(seed, SceneConfig(num_views=2, width=320, height=240)).images[0])
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "keep.txt").write_text("earlier results")
     code, out = run("sfm", p, tmp_path / "out", "--sfm-preset", "fast")
     assert code == 1
     line = one_line_error(out)
-    assert "no model" in line or "registered" in line
+    # no model at all (what COLMAP finds for these three), or one of fewer than 3 images
+    assert line.startswith(f"error: {p}: SfM found no model") or line.startswith(f"error: {p}: SfM registered only")
     assert (tmp_path / "out" / "keep.txt").read_text() == "earlier results"

@@ -17,7 +17,7 @@ import pytest
 from cider_pipeline import sfm, workspace
 from cider_pipeline.io.images import needs_normalising, plain_image_size, read_image, write_image
 
-from conftest import EXAMPLE, one_line_error, run
+from conftest import EXAMPLE, one_line_error, run, shared_data
 
 TEMPLE6 = [f"templeSR{i:04d}.png" for i in range(6, 12)]  # six neighbouring views that register
 
@@ -49,8 +49,6 @@ def palette_png(index, palette):
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 3, 0, 0, 0))
             + chunk(b"PLTE", palette.astype(np.uint8).tobytes()) + chunk(b"IDAT", zlib.compress(raw))
             + chunk(b"IEND", b""))
-
-
 
 
 @pytest.fixture
@@ -257,7 +255,8 @@ def test_awkward_photos_give_one_consistent_workspace(tmp_path):
     assert np.corrcoef(up, imgs[1].astype(float).ravel())[0, 1] > 0.8
     code, text = run("depth", out, "--method", "planesweep", "--max-size", 96, "--num-depths", 8,
                      "--num-views", 3)
-    assert code == 0, text
+    assert code == 0 and "depth: 6 views computed, 0 up to date" in text, text
+    assert len(list((out / "depth").glob("*_depth.pfm"))) == 6
 
 
 def test_tiny_images_are_skipped_and_huge_ones_shrunk(tmp_path, warnings_):
@@ -291,18 +290,14 @@ def test_mixed_sizes_with_a_single_camera_are_an_error(tmp_path):
     assert not (tmp_path / "out" / "sparse").exists()
 
 
-
 @pytest.mark.slow
 def test_disconnected_models_largest_kept_others_reported_or_written(tmp_path):
-    from conftest import SHARED_DATA
-
-    if not (SHARED_DATA / "kermit").is_dir():
-        pytest.skip("shared data not available")
+    kermit = shared_data("kermit")  # a second real scene (SfM must register it on its own)
     d = tmp_path / "photos"
     d.mkdir()
     for s in TEMPLE6:  # two scenes in one folder: two models
         shutil.copy(EXAMPLE / s, d / s)
-    for f in sorted((SHARED_DATA / "kermit").glob("*.jpg"))[:6]:
+    for f in sorted(kermit.glob("*.jpg"))[:6]:
         shutil.copy(f, d / f.name)
     out = tmp_path / "out"
     args = ["sfm", d, out, "--sfm-preset", "fast", "--max-image-size", 640, "--num-threads", 1]
@@ -315,7 +310,7 @@ def test_disconnected_models_largest_kept_others_reported_or_written(tmp_path):
     views = workspace.load_views(other)
     assert len(views) == 6 and {v.name[:6] for v in views} != kept  # the other scene
     code, text = run("depth", other, "--method", "planesweep", "--max-size", 96, "--num-depths", 8)
-    assert code == 0, text
+    assert code == 0 and "depth: 6 views computed" in text, text
     # without the flag: the largest kept, the other reported, and the old copy removed
     code, text = run(*args)
     assert code == 0 and "was not kept (--all-models writes it)" in text, text

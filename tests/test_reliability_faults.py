@@ -12,21 +12,24 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cider_pipeline import depth, workspace
+from cider_pipeline import depth, fuse, planesweep, workspace
 from cider_pipeline.io import mvsnet
 from cider_pipeline.io.images import write_image
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.lock import LOCK_NAME
 from cider_pipeline.sfm import workspace_writer
+from cider_pipeline.utils import atomic_path
 from cider_pipeline.views import select_sources
 
-from conftest import noise_workspace, one_line_error, ring_cameras, ring_scene, run, write_pinhole_model
+from conftest import (EXAMPLE, noise_workspace, one_line_error, ring_cameras, ring_scene, run,
+                      write_pinhole_model)
 
 REPO = Path(__file__).resolve().parents[1]
 # planesweep: bit-identical whatever the thread count (the network's last bits depend on it)
@@ -46,8 +49,6 @@ def snapshot(root):
 
 def temporary_files(root):
     return [p for p in Path(root).rglob(".*") if ".tmp" in p.name or p.name.startswith((".staging-", ".run-"))]
-
-
 
 
 @pytest.fixture(scope="module")
@@ -147,8 +148,6 @@ def test_leftovers_of_a_killed_run_are_removed_at_start(tiny_workspace):
 
 
 def test_interrupted_fuse_keeps_the_previous_cloud_and_resumes(tiny_workspace, monkeypatch):
-    from cider_pipeline import fuse
-
     ws = tiny_workspace
     assert run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)[0] == 0
     fuse_args = ["fuse", ws, "--min-confidence", 0.0, "--min-views", 2]
@@ -157,8 +156,6 @@ def test_interrupted_fuse_keeps_the_previous_cloud_and_resumes(tiny_workspace, m
     real = fuse.write_ply
 
     def interrupted(path, *a, **k):  # Ctrl-C in the middle of writing the PLY
-        from cider_pipeline.utils import atomic_path
-
         with atomic_path(path) as tmp:
             tmp.write_bytes(first[: len(first) // 2])
             raise KeyboardInterrupt
@@ -205,8 +202,6 @@ def test_interrupted_sfm_keeps_the_previous_workspace_and_redoes(tmp_path, monke
 
 @pytest.mark.slow
 def test_real_sfm_interrupted_by_sigint_resumes(tmp_path):
-    from conftest import EXAMPLE
-
     photos = tmp_path / "photos"
     photos.mkdir()
     for i in range(6, 12):
@@ -240,8 +235,6 @@ def test_disk_full_mid_run_names_the_file_and_keeps_earlier_outputs(tiny_workspa
         calls.append(path)
         if len(calls) < 3:
             return real(path, data)
-        from cider_pipeline.utils import atomic_path
-
         with atomic_path(path) as tmp:
             tmp.write_bytes(b"Pf\n8 4\n-1\n")
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
@@ -268,8 +261,6 @@ def test_disk_full_mid_run_names_the_file_and_keeps_earlier_outputs(tiny_workspa
 def test_read_only_output_folder_even_as_root(tiny_workspace, tmp_path, monkeypatch):
     """chmod cannot make a folder read-only for root (CI runs as root): the file system's
     answer, EROFS, is injected where the writes begin instead."""
-    import tempfile
-
     ws = tiny_workspace
     before = snapshot(ws)
     real_open = os.open
@@ -304,10 +295,8 @@ def test_read_only_output_folder_even_as_root(tiny_workspace, tmp_path, monkeypa
 @pytest.mark.parametrize("error", [RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried "
                                                 "to allocate 123456789 bytes"), MemoryError()])
 def test_out_of_memory_names_max_size_and_max_memory(tiny_workspace, monkeypatch, error):
-    import cider_pipeline.planesweep as ps
-
     ws = tiny_workspace
-    real = ps.plane_sweep
+    real = planesweep.plane_sweep
     calls = []
 
     def oom(*a, **k):
@@ -316,7 +305,7 @@ def test_out_of_memory_names_max_size_and_max_memory(tiny_workspace, monkeypatch
             raise error
         return real(*a, **k)
 
-    monkeypatch.setattr(ps, "plane_sweep", oom)
+    monkeypatch.setattr(planesweep, "plane_sweep", oom)
     code, out = run("depth", ws, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)
     assert code == 1
     line = one_line_error(out)
@@ -327,8 +316,6 @@ def test_out_of_memory_names_max_size_and_max_memory(tiny_workspace, monkeypatch
 
 
 def test_memory_error_outside_the_network_is_one_line_too(tiny_workspace, monkeypatch):
-    from cider_pipeline import fuse
-
     assert run("depth", tiny_workspace, "--method", "planesweep", "--max-size", 64, "--num-depths", 8)[0] == 0
 
     def oom(*a, **k):
@@ -336,7 +323,9 @@ def test_memory_error_outside_the_network_is_one_line_too(tiny_workspace, monkey
 
     monkeypatch.setattr(fuse, "fuse_views", oom)
     code, out = run("fuse", tiny_workspace)
-    assert code == 1 and "out of memory" in one_line_error(out) and "--max-size" in out
+    assert code == 1
+    assert one_line_error(out) == "error: out of memory: lower --max-size (or --num-depths), or cap it with --max-memory"
+    assert not (tiny_workspace / "fused.ply").exists() and temporary_files(tiny_workspace) == []
 
 
 # --- changed inputs: only what is stale is recomputed ---------------------------------------

@@ -172,14 +172,25 @@ def test_shared_intrinsics_give_one_colmap_camera(tmp_path):
     assert {im.camera_id for im in rec.images.values()} == {1}
 
 
-def test_text_model_is_read(tmp_path):
+def test_text_model_reads_as_the_binary_one(tmp_path):
     cams, points, vis = ring_scene(n=4)
     rec = colmap_io.build_reconstruction(cams, points, vis, [c.name for c in cams])
-    (tmp_path / "txt").mkdir()
-    rec.write_text(str(tmp_path / "txt"))
-    model = read_model(tmp_path / "txt")
-    assert isinstance(model, SparseModel) and len(model.cameras) == 4
-    np.testing.assert_allclose(model.cameras[2].t, cams[2].t, atol=1e-9)
+    for kind, write in (("txt", rec.write_text), ("bin", rec.write)):
+        (tmp_path / kind).mkdir()
+        write(str(tmp_path / kind))
+    text, binary = read_model(tmp_path / "txt"), read_model(tmp_path / "bin")
+    assert isinstance(text, SparseModel) and text.names == binary.names == [c.name for c in cams]
+    for a, b, c in zip(text.cameras, binary.cameras, cams):
+        for m in (a, b):
+            np.testing.assert_allclose(m.K, c.K, rtol=1e-12)
+            np.testing.assert_allclose(m.R, c.R, atol=1e-12)
+            np.testing.assert_allclose(m.t, c.t, atol=1e-12)
+            assert (m.width, m.height) == (c.width, c.height)
+    np.testing.assert_allclose(text.points, binary.points, atol=1e-12)
+    assert len(text.points) == len(np.unique(np.concatenate(vis)))
+    for i in range(4):
+        np.testing.assert_array_equal(text.visibility[i], binary.visibility[i])
+        np.testing.assert_allclose(text.observations[i], binary.observations[i], atol=1e-9)
 
 
 def test_missing_and_distorted_models(tmp_path):

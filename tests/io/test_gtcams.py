@@ -1,5 +1,6 @@
-"""GT camera readers (cider_pipeline.io.gtcams): synthetic files of every format, and the real
-benchmark data in ../shared/data (skipped when missing), checked against the objects they show."""
+"""GT camera readers (cider_pipeline.io.gtcams): synthetic files of every format, and real data
+checked against the objects they show: the bundled temple (examples/) always, the other benchmark
+sets where the shared data folder holds them (conftest.shared_data)."""
 import itertools
 from pathlib import Path
 
@@ -7,13 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
+from cider_pipeline.evaluate.reference import _epipolar_distance, fundamental_from_cameras
 from cider_pipeline.geometry import Camera, look_at, rotmat_to_qvec
 from cider_pipeline.io.gtcams import (dtu_object_sphere, read_dtu_masks, read_gt_cameras,
                                       read_strecha_camera)
 from cider_pipeline.io.images import write_image
 from cider_pipeline.utils import CiderError
 
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+from conftest import EXAMPLE, EXAMPLE_ROOT, shared_data
 
 
 def some_cameras(n=3, W=80, H=60):
@@ -154,8 +156,12 @@ def test_dtu_masks(tmp_path):
     expected = m >= 128
     np.testing.assert_array_equal(masks[3], expected)
     np.testing.assert_array_equal(masks[0], expected)
-    with pytest.raises(CiderError):
+    with pytest.raises(CiderError, match="nothing: mask folder does not exist"):
         read_dtu_masks(tmp_path / "nothing")
+    (tmp_path / "none").mkdir()
+    (tmp_path / "none" / "notes.txt").write_text("x")
+    with pytest.raises(CiderError, match=r"none: no mask images"):
+        read_dtu_masks(tmp_path / "none")
 
 
 # --- COLMAP -----------------------------------------------------------------------------------------
@@ -196,11 +202,15 @@ def test_colmap(tmp_path):
 
 # --- real data ---------------------------------------------------------------------------------------
 
-def need(name) -> Path:
-    p = DATA / name
-    if not p.is_dir():
-        pytest.skip(f"{name} not available")
-    return p
+def real_set(name) -> tuple[dict[str, Camera], Path]:
+    """The GT cameras and the image folder of a real data set: the temple from examples/, the
+    others from the shared data folder (the test skips, naming the folder, where it is missing)."""
+    if name == "templeSparseRing":
+        return read_gt_cameras(EXAMPLE_ROOT, image_dir=EXAMPLE), EXAMPLE
+    root = shared_data(name)
+    if name == "fountain-P11":
+        return read_gt_cameras(root / "gt_dense_cameras"), root / "images"
+    return read_gt_cameras(root), (root / "images" if (root / "images").is_dir() else root)
 
 
 def in_image(cam, uv, z):
@@ -215,8 +225,7 @@ MIDDLEBURY_BBOX = {  # from each data set's README.txt
 
 @pytest.mark.parametrize("name", sorted(MIDDLEBURY_BBOX))
 def test_middlebury_real(name):
-    root = need(name)
-    gt = read_gt_cameras(root)
+    gt, img_dir = real_set(name)
     assert len(gt) == 16
     lo, hi = map(np.array, MIDDLEBURY_BBOX[name])
     corners = np.array([np.where(b, hi, lo) for b in itertools.product([0, 1], repeat=3)])
@@ -225,7 +234,7 @@ def test_middlebury_real(name):
         uv, z = cam.project((lo + hi) / 2)
         assert in_image(cam, uv, z), n
         # the object's pixels (README: silhouettes at 0.19 of full scale) lie in the projected box
-        img = cv2.imread(str(root / n), cv2.IMREAD_GRAYSCALE)
+        img = cv2.imread(str(img_dir / n), cv2.IMREAD_GRAYSCALE)
         obj = np.argwhere(img > 0.19 * 255)[:, ::-1] + 0.5          # (u, v)
         cuv, _ = cam.project(corners)
         hull = cv2.convexHull(cuv.astype(np.float32))
@@ -239,7 +248,7 @@ def test_middlebury_real(name):
 
 
 def test_dtu_real():
-    root = need("dtu_scan37")
+    root = shared_data("dtu_scan37")
     gt = read_gt_cameras(root)
     assert len(gt) == 49 and list(gt)[0] == "000000.png"
     centre, radius = dtu_object_sphere(root / "cameras.npz")
@@ -260,8 +269,7 @@ def test_dtu_real():
 
 
 def test_fountain_real():
-    root = need("fountain-P11")
-    gt = read_gt_cameras(root / "gt_dense_cameras")
+    gt, img_dir = real_set("fountain-P11")
     assert len(gt) == 11
     # the point closest (least squares) to all optical axes: what the cameras look at
     A, b = np.zeros((3, 3)), np.zeros(3)
@@ -276,7 +284,7 @@ def test_fountain_real():
         uv, z = cam.project(X)
         assert in_image(cam, uv, z), n
         assert z > 2.0  # metres: in front of the camera, not at it
-        assert (root / "images" / n).is_file()
+        assert (img_dir / n).is_file()
 
 
 @pytest.mark.parametrize("name, pair", [
@@ -286,11 +294,7 @@ def test_fountain_real():
 ])
 def test_real_cameras_agree_with_image_matches(name, pair):
     """SIFT matches of two neighbouring views lie on the GT epipolar lines (to ~1 px)."""
-    from cider_pipeline.evaluate.reference import _epipolar_distance, fundamental_from_cameras
-
-    root = need(name)
-    gt = read_gt_cameras(root / "gt_dense_cameras" if name == "fountain-P11" else root)
-    img_dir = root / "images" if (root / "images").is_dir() else root
+    gt, img_dir = real_set(name)
     sift = cv2.SIFT_create(nfeatures=3000)
     feats = []
     for n in pair:

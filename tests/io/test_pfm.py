@@ -42,12 +42,13 @@ def test_reads_big_endian(tmp_path):
 
 def test_bad_files(tmp_path):
     (tmp_path / "x.pfm").write_bytes(b"P6\n2 2\n255\n")
-    with pytest.raises(CiderError, match="not a PFM"):
+    with pytest.raises(CiderError, match="x.pfm: not a PFM"):
         read_pfm(tmp_path / "x.pfm")
     (tmp_path / "t.pfm").write_bytes(b"Pf\n4 4\n-1\n" + b"\0" * 12)
-    with pytest.raises(CiderError, match="truncated"):
+    with pytest.raises(CiderError, match=r"t.pfm: truncated PFM \(3 of 16 values\)"):
         read_pfm(tmp_path / "t.pfm")
-    with pytest.raises(CiderError):
+    with pytest.raises(CiderError, match="missing.pfm: cannot read PFM"):
         read_pfm(tmp_path / "missing.pfm")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"HxW or HxWx3 array, got shape \(2, 2, 2\)"):
         write_pfm(tmp_path / "bad.pfm", np.zeros((2, 2, 2)))
+    assert not (tmp_path / "bad.pfm").exists()

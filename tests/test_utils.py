@@ -1,9 +1,16 @@
-"""Utilities: atomic writes (the target appears whole or not at all, with ordinary permissions), steady_malloc."""
+"""Utilities: atomic writes (the target appears whole or not at all, with ordinary permissions),
+matching file names to camera names, and steady_malloc (when depth asks for it)."""
 import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from cider_pipeline.utils import atomic_path, atomic_write_text
+from cider_pipeline import depth, utils
+from cider_pipeline.model import PRESETS
+from cider_pipeline.utils import atomic_path, atomic_write_text, match_by_name
 
 
 def test_atomic_write_replaces_and_has_umask_permissions(tmp_path):
@@ -29,20 +36,16 @@ def test_atomic_path_leaves_the_old_file_on_failure(tmp_path):
 
 
 def test_match_by_name_pairs_exact_then_by_key_one_to_one():
-    from pathlib import Path
-
-    import pytest
-
-    from cider_pipeline.utils import match_by_name
-
     def stem(s):
         return Path(s).stem
+
+    def refuse(ns, ts):
+        raise ValueError(", ".join(sorted(ns)))
+
     # exact names first; then stems, only where one to one ("b.png"/"b.jpg" both want camera "b")
     out = match_by_name(["a.png", "b.png", "b.jpg", "c.png", "x.png"], ["a.png", "b", "c.tif"], [(stem, stem)])
     assert out == {"a.png": "a.png", "c.png": "c.tif"}
-    with pytest.raises(ValueError, match="b.jpg, b.png"):
-        def refuse(ns, ts):
-            raise ValueError(", ".join(sorted(ns)))
+    with pytest.raises(ValueError, match="b.jpg, b.png"):  # the ambiguous names go to the refusal
         match_by_name(["b.png", "b.jpg"], ["b"], [(stem, stem)], refuse)
     # keys are tried in turn: file name before stem
     name = (lambda s: Path(s).name, lambda s: Path(s).name)
@@ -51,10 +54,6 @@ def test_match_by_name_pairs_exact_then_by_key_one_to_one():
 
 def test_steady_malloc_fixes_glibcs_threshold_once():
     """In a fresh process: True on glibc (and again on a second call), False elsewhere."""
-    import platform
-    import subprocess
-    import sys
-
     code = "from cider_pipeline.utils import steady_malloc; print(steady_malloc(), steady_malloc())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
@@ -62,9 +61,6 @@ def test_steady_malloc_fixes_glibcs_threshold_once():
 
 
 def test_steady_malloc_only_for_large_forwards(monkeypatch):
-    from cider_pipeline import depth, utils
-    from cider_pipeline.model import PRESETS
-
     calls = []
     monkeypatch.setattr(utils, "steady_malloc", lambda: calls.append(1) or True)
     cfg = PRESETS["cider"]

@@ -7,14 +7,13 @@ import sysconfig
 import pytest
 
 from cider_pipeline import ckernel
+from cider_pipeline.fuse import kernel as fusekernel
+from cider_pipeline.model.engine import agckernel
 
 
 def test_the_kernels_are_built_where_a_compiler_is():
     """setup.py builds them as optional extensions: with a C compiler on the machine they must be
     there (a failed build would silently leave fusion and the network on their slower paths)."""
-    from cider_pipeline.fuse import kernel as fusekernel
-    from cider_pipeline.model.engine import agckernel
-
     cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]  # setuptools' choice
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}) on this machine")
@@ -31,21 +30,31 @@ def test_switches(monkeypatch):
     assert not ckernel.disabled("CIDER_TEST_KERNEL")
 
 
-def test_a_missing_module_is_none():
-    assert ckernel.load("cider_pipeline._no_such_kernel", "v", 1, "CIDER_TEST_KERNEL") is None
+def test_a_switched_off_kernel_is_not_loaded(monkeypatch):
+    if fusekernel.KERNEL is None:
+        pytest.skip("the fusion kernel is not built")
+    monkeypatch.setenv("CIDER_TEST_KERNEL", "0")
+    assert ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", fusekernel.VERSION,
+                        "CIDER_TEST_KERNEL") is None
+
+
+def test_a_missing_module_is_none(caplog):
+    with caplog.at_level(logging.WARNING):
+        assert ckernel.load("cider_pipeline._no_such_kernel", "v", 1, "CIDER_TEST_KERNEL") is None
+    assert caplog.text == ""  # not built is normal: no warning
 
 
 def test_a_stale_build_is_refused_with_a_warning(caplog):
     """A built library whose interface version is not the source's (a stale build) is not used."""
-    from cider_pipeline.fuse import kernel as fusekernel
-
     if fusekernel.KERNEL is None:
         pytest.skip("the fusion kernel is not built")
     with caplog.at_level(logging.WARNING):
         lib = ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", fusekernel.VERSION + 1,
                            "CIDER_TEST_KERNEL")
-    assert lib is None and "stale build" in caplog.text
+    assert lib is None and "stale build" in caplog.text and "_fusekernel" in caplog.text
+    caplog.clear()
     with caplog.at_level(logging.WARNING):  # a library without the version symbol: a foreign build
         assert ckernel.load("cider_pipeline.fuse._fusekernel", "no_such_symbol", 1, "CIDER_TEST_KERNEL") is None
+    assert "does not load" in caplog.text and "no_such_symbol" in caplog.text
     assert ckernel.load("cider_pipeline.fuse._fusekernel", "cider_fusekernel_version", fusekernel.VERSION,
                         "CIDER_TEST_KERNEL") is not None

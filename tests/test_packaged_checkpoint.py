@@ -4,6 +4,8 @@ import pytest
 import torch
 
 from cider_pipeline import weights
+from cider_pipeline.model.engine.optimize import for_inference
+from cider_pipeline.train.dataset import quarter_depth
 from cider_pipeline.train.synthetic import SceneConfig, generate_scene
 
 MAX_MEDIAN_REL_ERROR = 0.025  # shipped weights: 1.45 %; random weights: 28 % (docs/TRAINING.md)
@@ -14,8 +16,6 @@ MIN_WITHIN_2PCT = 0.5       # shipped weights: 61.7 %; random weights: 4.7 %
 def test_packaged_checkpoint_predicts_depth_on_a_new_synthetic_scene():
     model, meta = weights.load_network()
     assert not meta["random"]
-    from cider_pipeline.model.engine.optimize import for_inference
-
     model = for_inference(model.eval())
     errs = []
     for seed in (123456, 654321):  # far from the training seeds (0..599, the validation 10,000,000+)
@@ -27,8 +27,6 @@ def test_packaged_checkpoint_predicts_depth_on_a_new_synthetic_scene():
         lo, hi = scene.depth_ranges[0]
         with torch.no_grad():
             out = model(imgs, K, R, t, torch.tensor([lo]), torch.tensor([hi]), 96)
-        from cider_pipeline.train.dataset import quarter_depth
-
         gt, valid = quarter_depth(scene.depths[0])
         pred = out["depth"][0].numpy()
         errs.append(np.abs(pred[valid] - gt[valid]) / gt[valid])

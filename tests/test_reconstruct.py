@@ -3,12 +3,11 @@ import shutil
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from cli.main import cli
 from cider_pipeline.io.ply import read_ply
+from cider_pipeline.workspace import load_views
 
-from conftest import EXAMPLE
+from conftest import EXAMPLE, run
 
 NAMES = [f"templeSR{i:04d}.png" for i in range(6, 12)]
 
@@ -24,24 +23,23 @@ def test_reconstruct_six_views_then_resume(tmp_path):
     out = tmp_path / "out"
     args = ["reconstruct", photos, out, "--sfm-preset", "fast", "--depth-preset", "fast",
             "--max-size", 320, "--num-depths", 64]
-    r = CliRunner().invoke(cli, [str(a) for a in args])
-    assert r.exit_code == 0, r.output
-    assert "corrupt.png" in r.output  # the warning names the skipped file
-    assert "summary:" in r.output
+    code, text = run(*args)
+    assert code == 0, text
+    assert "corrupt.png" in text  # the warning names the skipped file
+    assert "6 of 7 images registered" in text and "depth: 6 views computed, 0 up to date" in text, text
+    assert "summary:" in text
     pts, cols, normals = read_ply(out / "fused.ply")
-    assert len(pts) > 500, r.output
+    assert len(pts) > 500, text
     assert cols.dtype == np.uint8 and normals.shape == pts.shape
     # the temple lies inside its bounding box up to the SfM similarity: check the cloud is
     # compact (no points at wild depths), relative to the camera ring's size
-    from cider_pipeline.workspace import load_views
-
     views = load_views(out)
     centres = np.array([v.camera.center for v in views])
     ring = np.linalg.norm(centres - centres.mean(0), axis=1).mean()
     spread = np.linalg.norm(pts - np.median(pts, 0), axis=1)
     assert np.percentile(spread, 95) < 0.5 * ring
     before = (out / "fused.ply").read_bytes()
-    r2 = CliRunner().invoke(cli, [str(a) for a in args])
-    assert r2.exit_code == 0, r2.output
-    assert "up to date" in r2.output and "0 views computed" in r2.output
+    code, text = run(*args)
+    assert code == 0, text
+    assert "sfm: up to date" in text and "depth: 0 views computed, 6 up to date" in text, text
     assert (out / "fused.ply").read_bytes() == before

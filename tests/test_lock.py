@@ -11,11 +11,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
 
-from cli.main import cli
 from cider_pipeline.lock import LOCK_NAME, workspace_lock
 from cider_pipeline.utils import CiderError
+
+from conftest import one_line_error, run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -122,6 +122,17 @@ def test_stale_lock_whose_pid_was_reused_is_taken_over(tmp_path, cider_log):
     with workspace_lock(out):
         assert json.loads((out / LOCK_NAME).read_text())["pid"] == os.getpid()
     assert not (out / LOCK_NAME).exists()
+    assert any(f"pid {live}" in r.getMessage() and "gone" in r.getMessage() for r in cider_log)
+
+
+@pytest.mark.parametrize("content", ["", "{not json"])
+def test_an_empty_or_unreadable_lock_nobody_holds_is_taken_over(tmp_path, cider_log, content):
+    # e.g. a run killed between creating the lock file and writing its owner
+    (tmp_path / LOCK_NAME).write_text(content)
+    with workspace_lock(tmp_path) as path:
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+    assert not (tmp_path / LOCK_NAME).exists()
+    assert any("empty or unreadable; taking it over" in r.getMessage() for r in cider_log)
 
 
 def test_a_flock_held_lock_is_in_use_even_if_its_recorded_pid_is_dead(tmp_path):
@@ -216,12 +227,11 @@ def test_cli_refuses_a_workspace_in_use_and_leaves_it_unchanged(tiny_workspace, 
     before = snapshot(tiny_workspace)
     with workspace_lock(tiny_workspace):
         lock_before = (tiny_workspace / LOCK_NAME).read_text()
-        r = CliRunner().invoke(cli, [command, str(tiny_workspace)])
+        code, out = run(command, tiny_workspace)
         assert (tiny_workspace / LOCK_NAME).read_text() == lock_before
-    assert r.exit_code == 1, r.output
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in r.output, r.output
-    assert "in use by another cider run" in lines[0] and f"pid {os.getpid()}" in lines[0]
+    assert code == 1, out
+    line = one_line_error(out)
+    assert "in use by another cider run" in line and f"pid {os.getpid()}" in line
     assert snapshot(tiny_workspace) == before
 
 
@@ -229,10 +239,11 @@ def test_cli_sfm_and_reconstruct_lock_out(tmp_path):
     out = tmp_path / "out"
     with workspace_lock(out):
         for command in ("sfm", "reconstruct"):
-            r = CliRunner().invoke(cli, [command, str(tmp_path / "photos"), str(out)])
-            assert r.exit_code == 1, r.output
-            assert "in use by another cider run" in r.output, r.output
-    assert sorted(os.listdir(out)) == []
+            code, text = run(command, tmp_path / "photos", out)
+            assert code == 1, text
+            line = one_line_error(text)
+            assert "in use by another cider run" in line and f"pid {os.getpid()}" in line
+    assert os.listdir(out) == []  # nothing written, the lock gone with its holder
 
 
 @pytest.mark.parametrize("uses_pycolmap", [False, True])

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from cider_pipeline.geometry import (Camera, camera_from_mvsnet, decompose_projection, look_at,
-                                     qvec_to_rotmat, rotmat_to_qvec)
+from cider_pipeline.geometry import (Camera, camera_from_mvsnet, decompose_projection, depth_to_camera_points,
+                                     look_at, normals_from_depth, qvec_to_rotmat, rotmat_to_qvec)
 
 
 def random_rotation(rng):
@@ -70,13 +70,15 @@ def test_scaled_matches_scaling_pixel_coordinates(cam, s):
     assert np.allclose(cam.scaled(0.5).K[:2, 2], cam.K[:2, 2] / 2)
 
 
-def test_resized_to(cam):
+def test_resized_to_scales_each_axis_by_its_own_factor(cam):
     r = cam.resized_to(160, 100)
     assert (r.width, r.height) == (160, 100)
     assert np.allclose(r.K[0], cam.K[0] * 160 / 640) and np.allclose(r.K[1], cam.K[1] * 100 / 480)
+    X = cam.backproject(np.array([[300.0, 200.0], [10.0, 470.0]]), np.array([4.0, 2.5]))
+    assert np.allclose(r.project(X)[0], cam.project(X)[0] * [160 / 640, 100 / 480])
 
 
-def test_cropped(cam):
+def test_cropped_moves_the_pixels_not_the_pose(cam):
     X = cam.backproject(np.array([[300.0, 200.0]]), np.array([4.0]))
     crop = cam.cropped(100, 50, 200, 300)
     assert (crop.width, crop.height) == (200, 300)
@@ -85,7 +87,7 @@ def test_cropped(cam):
 
 
 @pytest.mark.parametrize("scale", [-3.7, 2.5])
-def test_decompose_projection(cam, scale):
+def test_decompose_projection_recovers_k_r_t_at_any_scale(cam, scale):
     P = scale * cam.P
     K, R, t = decompose_projection(P)
     assert np.allclose(K, cam.K) and np.allclose(R, cam.R) and np.allclose(t, cam.t)
@@ -107,15 +109,13 @@ def test_qvec_round_trip():
     assert np.allclose(qvec_to_rotmat([1, 0, 0, 0]), np.eye(3))
 
 
-def test_camera_from_mvsnet(cam):
+def test_camera_from_mvsnet_extrinsic(cam):
     c = camera_from_mvsnet(cam.extrinsic, cam.K, 640, 480, name="a", depth_range=(1.0, 2.0))
     assert np.allclose(c.R, cam.R) and np.allclose(c.t, cam.t) and np.allclose(c.center, cam.center)
     assert c.depth_range == (1.0, 2.0) and c.name == "a"
 
 
 def test_normals_from_depth_of_a_tilted_plane_and_an_edge():
-    from cider_pipeline.geometry import depth_to_camera_points, normals_from_depth
-
     K = np.array([[100.0, 0, 32], [0, 100, 24], [0, 0, 1]])
     rays = depth_to_camera_points(np.ones((48, 64)), K)
     depth = 2.0 / (1.0 - 0.5 * rays[..., 0])          # the plane z = 2 + 0.5 x
@@ -137,8 +137,6 @@ def test_normals_from_depth_of_a_tilted_plane_and_an_edge():
 
 def test_normals_from_depth_at_some_pixels_are_the_whole_maps_there():
     """``pixels=`` (what fusion uses) gives exactly the whole map's values: borders, edges, holes."""
-    from cider_pipeline.geometry import normals_from_depth
-
     K = np.array([[80.0, 0, 30], [0, 80, 20], [0, 0, 1]])
     rng = np.random.default_rng(1)
     depth = 3.0 + rng.random((40, 60)) * 0.1

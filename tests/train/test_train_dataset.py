@@ -10,8 +10,10 @@ from cider_pipeline.geometry import Camera
 from cider_pipeline.io.images import write_image
 from cider_pipeline.io.mvsnet import write_cam, write_pair
 from cider_pipeline.io.pfm import write_pfm
+from cider_pipeline.model import feature_intrinsics
 from cider_pipeline.train.dataset import MVSDataset, intrinsics_for_image, quarter_depth
 from cider_pipeline.train.synthetic import SceneConfig, generate_scene, write_scene_mvsnet
+from cider_pipeline.utils import CiderError
 
 
 @pytest.fixture(scope="module")
@@ -118,8 +120,6 @@ def test_photo_consistency_of_a_sample(scene_dir):
 def test_quarter_depth_rule():
     # a plane: the quarter map holds the depth at image coordinates (4c + 0.5, 4r + 0.5),
     # where the network's output pixels look (feature_intrinsics)
-    from cider_pipeline.model import feature_intrinsics
-
     H, W = 32, 48
     a, bb, cc = 0.0008, 0.0006, 0.25
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
@@ -158,7 +158,7 @@ def test_sampling_rules(scene_dir, scene):
     loader = torch.utils.data.DataLoader(aug, batch_size=2)
     batch = next(iter(loader))
     assert batch["images"].shape == (2, 2, 3, 64, 96) and batch["depth_min"].shape == (2,)
-    with pytest.raises(Exception):
+    with pytest.raises(CiderError, match="image 160x128 is smaller than the crop 320x256"):
         MVSDataset(scene_dir, crop=(320, 256))[0]
 
 

@@ -1,12 +1,20 @@
-"""`cider train`: a short run lowers the loss, resumes, and exports loadable weights."""
+"""`cider train`: a short run lowers the loss, resumes, and exports loadable weights; mixed-in
+self-supervised batches, best.pt chosen by real keypoints, and the moving average of the weights."""
 import json
 
+import pytest
 import torch
 
-from cider_pipeline.model import cider_loss
+from cider_pipeline.io.images import write_image
+from cider_pipeline.model import CIDER, cider_loss
 from cider_pipeline.model.checkpoint import load_checkpoint
+from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
 from cider_pipeline.train import loop
 from cider_pipeline.train.dataset import MVSDataset
+from cider_pipeline.train.realdata import DEFAULTS as REAL_DATA_DEFAULTS
+from cider_pipeline.train.realdata import AdaptData
+from cider_pipeline.train.synthetic import SceneConfig, generate_scene, sparse_points, write_scene_mvsnet
+from cider_pipeline.utils import CiderError
 
 
 def _loss_on_training_views(ckpt, data_dir, num_depths):
@@ -45,10 +53,6 @@ def test_short_run_lowers_the_loss_resumes_and_exports(tmp_path):
 
 
 def test_existing_run_needs_resume(tmp_path):
-    import pytest
-
-    from cider_pipeline.utils import CiderError
-
     run = tmp_path / "run"
     loop.main(run, "tiny", iterations=1, num_scenes=1, progress=False)
     with pytest.raises(CiderError, match="--resume"):
@@ -67,8 +71,6 @@ def test_the_same_seed_gives_the_same_run(tmp_path):
 
 
 def test_self_supervised_batches_from_a_real_workspace_are_mixed_in(tmp_path):
-    from cider_pipeline.train.synthetic import SceneConfig, generate_scene, write_scene_mvsnet
-
     scene = generate_scene(5, SceneConfig(num_views=3, width=96, height=64, rig="ring"))
     real = write_scene_mvsnet(scene, tmp_path / "real")  # stands for a `cider sfm` workspace
     weights = []
@@ -90,10 +92,6 @@ def test_self_supervised_batches_from_a_real_workspace_are_mixed_in(tmp_path):
 
 def _workspace_with_keypoints(tmp_path):
     """A `cider sfm`-like workspace (images, cams, pair, a sparse model) of a rendered scene."""
-    from cider_pipeline.io.images import write_image
-    from cider_pipeline.sfm.workspace_writer import write_workspace_from_cameras
-    from cider_pipeline.train.synthetic import SceneConfig, generate_scene, sparse_points
-
     scene = generate_scene(5, SceneConfig(num_views=4, width=128, height=96, rig="ring"))
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -140,12 +138,8 @@ def test_resuming_with_real_val_chooses_best_pt_afresh(tmp_path, monkeypatch):
 
 
 def test_self_supervised_batches_leave_batch_norm_statistics_alone(tmp_path):
-    from cider_pipeline.adapt import confs
-    from cider_pipeline.train.realdata import AdaptData
-    from cider_pipeline.model import CIDER
-
     real = _workspace_with_keypoints(tmp_path)
-    data = AdaptData(real, dict(confs["default"], crop=[64, 64], num_views=3))
+    data = AdaptData(real, dict(REAL_DATA_DEFAULTS, crop=[64, 64], num_views=3))
     model = CIDER()
     model.train()
     before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
@@ -162,14 +156,9 @@ def test_ema_averages_weights_and_statistics_over_the_steps_and_resumes(tmp_path
     # ema = d: a_k = d a_(k-1) + (1 - d) s_k over the network's state s_k after each step (weights
     # after the step, batch norm's running statistics after that step's forward), a_0 the start;
     # integer buffers are copied; the average survives --resume and is what --export writes
-    import pytest
-
-    import cider_pipeline.model as model_pkg
-    from cider_pipeline.utils import CiderError
-
     nets, states = [], []
 
-    class Recorded(model_pkg.CIDER):
+    class Recorded(CIDER):
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
             nets.append(self)
@@ -181,7 +170,7 @@ def test_ema_averages_weights_and_statistics_over_the_steps_and_resumes(tmp_path
             states.append({n: t.detach().clone() for n, t in nets[-1].state_dict().items()})
             return out
 
-    monkeypatch.setattr(model_pkg, "CIDER", Recorded)
+    monkeypatch.setattr(loop, "CIDER", Recorded)
     monkeypatch.setattr(torch.optim, "Adam", Recording)
     run = tmp_path / "run"
     loop.main(run, "tiny", iterations=2, num_scenes=1, ema=0.5, progress=False)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -194,7 +195,6 @@ def test_write_and_generate_dataset_resume(tmp_path):
     # resume: complete scenes are kept, a missing one is regenerated identically
     mtime = (s0 / "scene.json").stat().st_mtime_ns
     img1 = read_image(paths[1] / "images" / "00000000.png")
-    import shutil
     shutil.rmtree(paths[1])
     generate_dataset(tmp_path, 3, seed=3, config=cfg, progress=False)
     assert (s0 / "scene.json").stat().st_mtime_ns == mtime

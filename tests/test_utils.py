@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from cider_pipeline import depth, utils
+from cider_pipeline import depth
 from cider_pipeline.model import PRESETS
 from cider_pipeline.utils import atomic_path, atomic_write_text, match_by_name
 
@@ -62,7 +62,7 @@ def test_steady_malloc_fixes_glibcs_threshold_once():
 
 def test_steady_malloc_only_for_large_forwards(monkeypatch):
     calls = []
-    monkeypatch.setattr(utils, "steady_malloc", lambda: calls.append(1) or True)
+    monkeypatch.setattr(depth, "steady_malloc", lambda: calls.append(1) or True)  # the name depth calls
     cfg = PRESETS["cider"]
     # the bundled example (640x480 -> 160x120 features) at D = 192: glibc's own threshold
     assert depth.steady_malloc_for(cfg, 120, 160, 192, 5) is False and calls == []

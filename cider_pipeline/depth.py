@@ -239,8 +239,8 @@ def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int],
 def _deterministic(fn):
     """Run ``fn`` with torch's deterministic kernels, restoring the caller's setting after.
 
-    Process-wide, the setting made later training in the same process (tests, benchmarks,
-    `cider adapt` after `cider depth`) about 1.7 x slower on the CPU.
+    The setting is process-wide, and deterministic kernels slow down later training in the same
+    process (tests, benchmarks, `cider adapt` after `cider depth`) on the CPU.
     """
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):

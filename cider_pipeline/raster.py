@@ -131,7 +131,7 @@ def read_mask(path, image_cam: Camera, depth_cam: Camera) -> np.ndarray:
     depth grid like the colours (:func:`colors_at_depth_resolution`); a depth pixel is kept only
     when its whole footprint is object (area average >= 0.999): a depth pixel that straddles the
     silhouette mixes object and background depth, and fused it lands outside the object in
-    other views (docs/BENCHMARKS.md, "Where DTU's visual-hull precision goes").
+    other views (docs/BENCHMARKS.md, "Masks and the visual hull").
     """
     m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if m is None:

@@ -65,7 +65,7 @@ confs = {
     # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
     # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
     # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
-    # benchmark set (docs/BENCHMARKS.md, "Fusion against COLMAP's").
+    # benchmark set (docs/BENCHMARKS.md, "The normal check").
     "normals": {**_PAPER, "max_normal_error": 10.0},
     # Half the source views checked per reference: faster.
     "fast": {**_PAPER, "num_sources": 5},

@@ -444,10 +444,38 @@ def _reconstruct(ctx, photos, out, overwrite, o):
         t = time.time()
         _report_mesh(_run_mesh(out, overwrite, o["mesh_preset"]))
         times["mesh"] = time.time() - t
+    t = time.time()
+    _report_report(_run_report(out, progress=False))
+    times["report"] = time.time() - t
     click.echo("summary: "
                f"{s.get('images', '?')} images found, {s.get('registered', '?')} registered, "
                f"{d['computed'] + d['skipped']} views with depth, {f.get('num_points', 0)} points fused; "
                + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
+
+
+def _run_report(out, output=None, progress=True):
+    from cider_pipeline import report
+
+    return report.main(out, output=output, progress=progress)
+
+
+def _report_report(s):
+    click.echo(f"report: {s['output']} ({s['bytes'] / 1e6:.1f} MB, {s['views']} views, {s['warnings']} warnings)")
+
+
+@cli.command("report")
+@click.argument("out", type=click.Path())
+@click.option("--output", type=click.Path(), default=None, help="HTML path (default OUT/report.html).")
+@handle_errors
+def report_cmd(out, output):
+    """Write OUT/report.html: one self-contained page of what the run did (opens offline).
+
+    Inputs (photos used and skipped, and why), SfM (registered images, reprojection error,
+    tracks, a top view), every view's photo, depth and confidence, fusion (points, renders of
+    the cloud), each stage's time and settings, and the warnings. `cider reconstruct` writes it
+    at the end.
+    """
+    _report_report(_run_report(out, output))
 
 
 @cli.command()

@@ -1,0 +1,232 @@
+"""What a workspace says about its run: the facts the report shows, read from its files.
+
+Nothing is recomputed: the inputs, SfM and fusion come from ``records/*.json`` (what each stage
+wrote when it ran), the sparse model from ``sparse/``, the cameras and sources from ``cams/``
+and ``pair.txt`` (:func:`cider_pipeline.workspace.load_views`), the share of confident pixels
+from ``depth/*_conf.pfm``, the clouds from ``fused.ply`` (and ``mesh.ply`` where ``cider
+mesh`` wrote one).  A stage that has not run leaves its part ``None``.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import workspace as ws
+from ..geometry import Camera
+from ..io.colmap import read_model
+from ..io.pfm import read_pfm
+from ..io.ply import read_ply
+from ..utils import CiderError
+from ..views import MIN_RELATIVE_SCORE, select_sources
+
+logger = logging.getLogger("cider")
+
+#: the stages in the order a run does them; records of other stages follow in name order
+STAGE_ORDER = ("sfm", "adapt", "depth", "fuse", "mesh")
+MESH = "mesh.ply"
+CONFIDENT = 0.8  # the share of pixels at least this confident (fusion's default threshold)
+
+
+@dataclass
+class ViewFacts:
+    index: int
+    name: str
+    camera: Camera
+    image_path: Path
+    sources: list[str]  # names of the sources depth uses (pair.txt's best when depth has not run)
+    depth_png: Path | None = None  # previews, when depth wrote them
+    conf_png: Path | None = None
+    depth_size: tuple[int, int] | None = None  # (width, height) of the depth map
+    confident: float | None = None  # share of pixels with confidence >= the threshold
+    fused: dict | None = None  # the fuse record's per-view counts
+
+
+@dataclass
+class StageFacts:
+    name: str
+    seconds: float | None
+    settings: dict
+    times: dict = field(default_factory=dict)  # the stage's own steps (sfm: extract, match, ...)
+
+
+@dataclass
+class Facts:
+    """Everything the report shows about one workspace."""
+
+    root: Path
+    views: list[ViewFacts]
+    stages: list[StageFacts]
+    warnings: list[str]
+    inputs: dict | None = None  # found, used, skipped (name, reason); None without an sfm record
+    sfm: dict | None = None  # registered, unregistered, reprojection error, track lengths, points
+    depth: dict | None = None  # settings, views done
+    fusion: dict | None = None  # points, views histogram
+    confident_threshold: float = CONFIDENT
+    sparse_points: np.ndarray | None = None  # (P, 3) and colours (P, 3) uint8
+    sparse_colors: np.ndarray | None = None
+    cloud: tuple[np.ndarray, np.ndarray] | None = None  # fused.ply: points, colours
+    mesh: tuple[np.ndarray, np.ndarray] | None = None  # mesh.ply's vertices, colours
+
+
+def collect(root) -> Facts:
+    """The facts of the workspace ``root``; CiderError (one line) when it is not a workspace."""
+    root = Path(root)
+    views = ws.load_views(root)
+    records = read_records(root)
+    facts = Facts(root=root, views=[], stages=stage_facts(records), warnings=[])
+    facts.inputs, facts.sfm = sfm_facts(root, records.get("sfm"), views)
+    facts.depth = depth_facts(records.get("depth"), views)
+    fuse_record = records.get("fuse")
+    facts.views = [view_facts(root, v, views, facts.depth, fuse_record, facts.confident_threshold)
+                   for v in views]
+    facts.fusion = fusion_facts(root, fuse_record)
+    facts.sparse_points, facts.sparse_colors = sparse_points(root)
+    facts.cloud = read_cloud(root / ws.FUSED) if facts.fusion else None
+    facts.mesh = read_cloud(root / MESH) if (root / MESH).is_file() else None
+    facts.warnings = warnings(facts, records)
+    return facts
+
+
+def read_records(root: Path) -> dict[str, dict]:
+    """``{stage: record}`` of every readable ``records/*.json``."""
+    d = root / ws.RECORDS
+    names = sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
+    records = {n: ws.read_record(root, n) for n in names}
+    return {n: r for n, r in records.items() if isinstance(r, dict)}
+
+
+def stage_facts(records: dict[str, dict]) -> list[StageFacts]:
+    order = [s for s in STAGE_ORDER if s in records] + sorted(set(records) - set(STAGE_ORDER))
+    out = []
+    for name in order:
+        r = records[name]
+        summary = r.get("summary") if isinstance(r.get("summary"), dict) else {}
+        result = r.get("result") if isinstance(r.get("result"), dict) else {}
+        times = summary.get("stage_times") if isinstance(summary.get("stage_times"), dict) else {}
+        seconds = times.get("total", summary.get("time_s", result.get("seconds", r.get("time_s"))))
+        steps = {k: v for k, v in times.items() if k != "total"}
+        out.append(StageFacts(name, None if seconds is None else float(seconds),
+                              r.get("settings") or summary.get("settings") or {}, steps))
+    return out
+
+
+def sfm_facts(root: Path, record: dict | None, views: list[ws.View]) -> tuple[dict | None, dict | None]:
+    """(inputs, sfm) from the sfm record and the sparse model; inputs is None without a record."""
+    summary = (record or {}).get("summary") or {}
+    inputs = None
+    if summary:
+        skipped = list(summary.get("images_skipped") or [])
+        inputs = {"found": summary.get("images"), "used": len(summary.get("view_names") or []) or len(views),
+                  "skipped": skipped, "image_dir": summary.get("image_dir"),
+                  "from_colmap": summary.get("from_colmap"), "cameras_from": summary.get("cameras_from")}
+    if not (root / ws.SPARSE).is_dir():
+        return inputs, None
+    model = read_model(root / ws.SPARSE)
+    tracks = np.bincount(np.concatenate(model.visibility), minlength=len(model.points)) if model.visibility \
+        else np.zeros(0, int)
+    stats = summary.get("model") or {}
+    sfm = {
+        "registered": list(model.names),
+        "unregistered": list(summary.get("unregistered") or []),
+        "rejected": list(summary.get("rejected") or []),
+        "other_models": list(summary.get("other_models") or []),
+        "points": int(len(model.points)),
+        "mean_reprojection_error": stats.get("mean_reprojection_error"),
+        "track_length_mean": float(tracks.mean()) if len(tracks) else None,
+        "track_lengths": {int(k): int(n) for k, n in enumerate(np.bincount(tracks)) if n and k},
+        "recorded": bool(summary),
+    }
+    return inputs, sfm
+
+
+def depth_facts(record: dict | None, views: list[ws.View]) -> dict | None:
+    if not record:
+        return None
+    done = record.get("views") if isinstance(record.get("views"), dict) else {}
+    return {"settings": record.get("settings") or {}, "done": sorted(int(i) for i in done),
+            "missing": [v.name for v in views if str(v.index) not in done]}
+
+
+def view_facts(root: Path, v: ws.View, views: list[ws.View], depth: dict | None, fuse_record: dict | None,
+               threshold: float) -> ViewFacts:
+    names = {u.index: u.name for u in views}
+    if depth:
+        s = depth["settings"]
+        used = select_sources(v.sources, int(s.get("num_views", 5)) - 1,
+                              float(s.get("min_source_score", MIN_RELATIVE_SCORE)))
+    else:
+        used = [i for i, _ in v.sources[:4]]
+    facts = ViewFacts(v.index, v.name, v.camera, v.image_path, [names[i] for i in used if i in names])
+    p = ws.depth_paths(root, v.index)
+    facts.depth_png = p["depth_png"] if p["depth_png"].is_file() else None
+    facts.conf_png = p["conf_png"] if p["conf_png"].is_file() else None
+    if p["conf"].is_file():
+        conf = read_pfm(p["conf"])
+        facts.depth_size = (int(conf.shape[1]), int(conf.shape[0]))
+        facts.confident = float(np.mean(conf >= threshold)) if conf.size else 0.0
+    per_view = (fuse_record or {}).get("per_view") or {}
+    facts.fused = per_view.get(v.name)
+    return facts
+
+
+def fusion_facts(root: Path, record: dict | None) -> dict | None:
+    summary = (record or {}).get("summary") or {}
+    if not summary:
+        return None
+    hist = {int(k): int(n) for k, n in (summary.get("views_histogram") or {}).items()}
+    return {"points": int(summary.get("num_points", 0)), "views_histogram": dict(sorted(hist.items())),
+            "views": summary.get("num_views"), "skipped_views": list(summary.get("skipped_views") or []),
+            "output": summary.get("output"), "present": (root / ws.FUSED).is_file()}
+
+
+def sparse_points(root: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    if not (root / ws.SPARSE).is_dir():
+        return None, None
+    model = read_model(root / ws.SPARSE)
+    return model.points, model.colors
+
+
+def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """Points and colours of a PLY (a mesh: its vertices); None, with a warning, if unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        points, colors, _ = read_ply(path)
+    except CiderError as e:
+        logger.warning("report: %s", e)
+        return None
+    return points, colors
+
+
+def warnings(facts: Facts, records: dict[str, dict]) -> list[str]:
+    """What the records say was left out, skipped or suspicious, one line each."""
+    out = []
+    for s in (facts.inputs or {}).get("skipped", []):
+        out.append(f"photo {s.get('name')} skipped: {s.get('reason')}")
+    sfm = facts.sfm or {}
+    for name in sfm.get("unregistered", []):
+        out.append(f"photo {name} not registered by SfM")
+    for r in sfm.get("rejected", []):
+        out.append(f"view {r.get('index')} ({r.get('name')}) rejected: {r.get('reason')}")
+    for m in sfm.get("other_models", []):
+        where = m.get("workspace")
+        out.append(f"another SfM model ({m.get('registered')} images, {m.get('points')} points) "
+                   + (f"written to {where}" if where else "not kept"))
+    if facts.depth:
+        for name in facts.depth["missing"]:
+            out.append(f"view {name} has no depth map")
+    for name in (facts.fusion or {}).get("skipped_views", []):
+        out.append(f"view {name} not fused (no depth map)")
+    if facts.fusion and facts.fusion["points"] == 0:
+        out.append("fusion kept no points")
+    if facts.fusion and not facts.fusion["present"]:
+        out.append(f"{ws.FUSED} is missing although fusion ran")
+    adapt = (records.get("adapt") or {}).get("result") or {}
+    if adapt.get("kept_original"):
+        out.append("adapt: kept the starting weights (adaptation did not improve the validation views)")
+    for v in adapt.get("skipped_views") or []:
+        out.append(f"adapt: view {v.get('name')} skipped: {v.get('reason')}")
+    return out

@@ -190,15 +190,47 @@ def sparse_points(root: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """Points and colours of a PLY (a mesh: its vertices); None, with a warning, if unreadable."""
+    """Points and colours of a PLY (a mesh: its vertices); None, with a warning, if unreadable.
+
+    A PLY in the layout cider writes (:mod:`cider_pipeline.io.ply`) is read with numpy;
+    others through :func:`~cider_pipeline.io.ply.read_ply` (open3d, whose import alone takes
+    longer than the rest of the report).
+    """
     if not path.is_file():
         return None
+    own = read_own_ply(path)
+    if own is not None:
+        return own
     try:
         points, colors, _ = read_ply(path)
     except CiderError as e:
         logger.warning("report: %s", e)
         return None
     return points, colors
+
+
+_OWN_PROPERTIES = [b"property float x", b"property float y", b"property float z", b"property float nx",
+                   b"property float ny", b"property float nz", b"property uchar red",
+                   b"property uchar green", b"property uchar blue"]
+_OWN_RECORD = np.dtype([("xyz", "<f4", 3), ("normal", "<f4", 3), ("rgb", "u1", 3)])
+
+
+def read_own_ply(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(points, colours) of a binary PLY of exactly cider's layout; None for any other PLY."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return None
+    lines = [ln.strip() for ln in head[:end].split(b"\n")[1:] if ln.strip() and not ln.startswith(b"comment")]
+    if (len(lines) != 2 + len(_OWN_PROPERTIES) or lines[0] != b"format binary_little_endian 1.0"
+            or not lines[1].startswith(b"element vertex ") or lines[2:] != _OWN_PROPERTIES):
+        return None
+    count = int(lines[1].split()[2])
+    data = np.fromfile(path, dtype=_OWN_RECORD, count=count, offset=end + len(b"end_header\n"))
+    if len(data) != count:
+        return None
+    return data["xyz"].copy(), data["rgb"].copy()
 
 
 def warnings(facts: Facts, records: dict[str, dict]) -> list[str]:

@@ -1,0 +1,82 @@
+"""The report's numpy renderer against hand-computed projections."""
+import numpy as np
+
+from cider_pipeline.geometry import Camera, look_at
+from cider_pipeline.report.render import BACKGROUND, render_camera, render_points, thumbnail, top_view, zbuffer
+
+RED, GREEN = (255, 0, 0), (0, 255, 0)
+
+
+def camera(width=40, height=30):
+    """Looking down +z from the origin; the optical axis meets pixel (row 10, col 20)."""
+    K = np.array([[50.0, 0, 20.5], [0, 50.0, 10.5], [0, 0, 1]])
+    return Camera(K, np.eye(3), np.zeros(3), width, height)
+
+
+def drawn(image):
+    return np.argwhere((image != BACKGROUND).any(axis=2))
+
+
+def test_a_point_lands_on_the_pixel_its_projection_falls_in():
+    # (0, 0, 4) projects to (u, v) = (20.5, 10.5): the centre of pixel (row 10, col 20);
+    # (0.2, -0.1, 2) to (20.5 + 5, 10.5 - 2.5) = (25.5, 8.0): pixel (row 8, col 25)
+    image = render_points(camera(), np.array([[0, 0, 4.0], [0.2, -0.1, 2.0]]), np.array([RED, GREEN]), radius=0)
+    assert tuple(image[10, 20]) == RED and tuple(image[8, 25]) == GREEN
+    assert sorted(map(tuple, drawn(image))) == [(8, 25), (10, 20)]
+
+
+def test_the_nearer_point_wins_whatever_the_order():
+    near, far = [0, 0, 2.0], [0, 0, 6.0]  # the same ray
+    for pts, cols, want in [([near, far], [RED, GREEN], RED), ([far, near], [GREEN, RED], RED)]:
+        image = render_points(camera(), np.array(pts), np.array(cols, np.uint8), radius=2)
+        assert tuple(image[10, 20]) == want
+    # a far point's splat still shows where the near one's does not reach
+    image = render_points(camera(), np.array([[0, 0, 2.0], [0.4, 0, 10.0]]), np.array([RED, GREEN]), radius=1)
+    assert tuple(image[10, 22]) == GREEN and tuple(image[10, 21]) == RED
+
+
+def test_a_splat_covers_the_square_around_its_pixel_and_is_clipped_at_the_border():
+    image = render_points(camera(), np.array([[0, 0, 4.0]]), np.array([RED]), radius=2)
+    assert len(drawn(image)) == 25 and (drawn(image).min(0) == [8, 18]).all()
+    corner = render_points(camera(), np.array([[-1.6, -0.8, 4.0]]), np.array([RED]), radius=2)  # (0.5, 0.5)
+    assert sorted(map(tuple, drawn(corner))) == [(r, c) for r in range(3) for c in range(3)]  # around (0, 0)
+
+
+def test_points_behind_the_camera_or_outside_are_not_drawn():
+    pts = np.array([[0, 0, -4.0], [10.0, 0, 1.0], [0, 0, 0.0]])
+    assert len(drawn(render_points(camera(), pts, np.array([RED] * 3)))) == 0
+    assert len(drawn(render_points(camera(), np.zeros((0, 3)), np.zeros((0, 3), np.uint8)))) == 0
+
+
+def test_zbuffer_keeps_the_smallest_depth_of_each_pixel():
+    pixels, nearest = zbuffer(np.array([5, 3, 5, 3, 7]), np.array([2.0, 1.0, 1.0, 4.0, 9.0]))
+    assert pixels.tolist() == [3, 5, 7] and nearest.tolist() == [1, 2, 4]
+
+
+def test_render_camera_keeps_the_aspect_and_the_projection():
+    cam = camera(400, 300)
+    small = render_camera(cam, 80)
+    assert (small.width, small.height) == (80, 60)
+    uv, _ = cam.project(np.array([0.3, 0.1, 3.0]))
+    uv_small, _ = small.project(np.array([0.3, 0.1, 3.0]))
+    assert np.allclose(uv_small, uv * 0.2)
+
+
+def test_top_view_draws_the_cameras_and_the_points_from_above():
+    cams = []
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        R, t = look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 1.0]), np.zeros(3))
+        cams.append(Camera(np.array([[50.0, 0, 20], [0, 50, 15], [0, 0, 1]]), R, t, 40, 30))
+    pts = np.array([[0, 0, 0.0], [0, 0, 0.5]])  # one above the other: the higher one is seen
+    image = top_view(cams, pts, np.array([GREEN, (0, 0, 255)], np.uint8), size=200)
+    assert image.shape == (200, 200, 3)
+    blue = np.argwhere((image == (0, 0, 255)).all(axis=2))
+    assert len(blue) == 1 and abs(blue[0] - 100).max() <= 1  # the centre of the ring, drawn on top
+    assert not (image == GREEN).all(axis=2).any()
+    red = np.argwhere((image[..., 0] > 150) & (image[..., 1] < 80) & (image[..., 2] < 80))
+    assert len(red) > 8 * 9 and np.ptp(red, axis=0).min() > 150  # the ring of cameras spans the picture
+
+
+def test_thumbnail_shrinks_to_the_long_side_and_never_enlarges():
+    assert thumbnail(np.zeros((300, 600, 3), np.uint8), 240).shape == (120, 240, 3)
+    assert thumbnail(np.zeros((30, 60, 3), np.uint8), 240).shape == (30, 60, 3)

@@ -21,6 +21,7 @@ MVSNet test folder, so COLMAP and MVSNet-family tools can read it::
       depth/NNNNNNNN_color.png    the view's image at the depth map's resolution (the fused colours)
       fused.ply                   fused, coloured point cloud with normals (binary PLY)
       mesh.ply                    coloured triangle mesh of fused.ply (`cider mesh`; or mesh.obj, mesh.glb)
+      report.html                 the run's report, one self-contained page (`cider report`)
       adapt/cider.pt              network weights adapted to this workspace (`cider adapt`), used by depth
       adapt/log.jsonl             the adaptation's log (adapt/state.pt while it runs: resume)
       sfm/                        SfM intermediates: database.db, models/ (and .run-* while it runs)
@@ -152,7 +153,7 @@ logger = logging.getLogger("cider")
 # a temporary file of utils.atomic_path: .STEM.XXXXXXXX.tmpSUFFIX (mkstemp's 8 random characters)
 _TEMP_FILE = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp")
 _TEMP_DIRS = {".": (".staging-", ".old-"), SFM: (".run-", ".old-")}  # folder: prefixes of temporary folders
-_WORKSPACE_FILES = {"fused", "mesh", "pair", "image_names"}  # stems of the files at the top of a workspace
+_WORKSPACE_FILES = {"fused", "mesh", "pair", "image_names", "report"}  # stems of the files at the top of a workspace
 _WORKSPACE_DIRS = (DEPTH, CAMS, RECORDS, STEREO, SPARSE, SFM)
 
 

@@ -2,7 +2,7 @@
 
 * :func:`render_points`: a cloud seen through a camera (the package's convention,
   :mod:`cider_pipeline.geometry`): every point projected, drawn as a square splat, the nearest
-  point of each pixel kept (a z-buffer, resolved by sorting, so ties go the same way every run).
+  point of each pixel kept (a z-buffer; of equally near points the first, every run alike).
 * :func:`top_view`: the cameras and the sparse points from above, orthographic, "up" being
   the mean of the cameras' up directions (the photos are taken upright).
 * :func:`thumbnail`: an image shrunk to a given longest side.
@@ -17,16 +17,20 @@ from ..geometry import Camera
 BACKGROUND = (255, 255, 255)
 
 
-def zbuffer(pixels: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For flat pixel indices ``pixels`` (N,) with ``depth`` (N,): (pixels drawn, index of the
-    nearest entry of each), pixels in increasing order; ties go to the lower index."""
-    if len(pixels) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    order = np.lexsort((np.arange(len(pixels)), depth, pixels))
-    first = np.ones(len(order), bool)
-    first[1:] = pixels[order[1:]] != pixels[order[:-1]]
-    keep = order[first]
-    return pixels[keep], keep
+def zbuffer(batches, depth: np.ndarray, num_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest point of each pixel.  ``batches()`` (called twice) yields pairs (flat pixel
+    indices in ``[0, num_pixels)``, the points they belong to, indices into ``depth``).
+    Returns (pixels drawn, in increasing order; the nearest point of each, of equally near
+    points the lowest index).  Memory is that of one batch, not of all of them."""
+    nearest = np.full(num_pixels, np.inf)
+    for pixels, which in batches():
+        np.minimum.at(nearest, pixels, depth[which])
+    first = np.full(num_pixels, len(depth))
+    for pixels, which in batches():
+        wins = depth[which] == nearest[pixels]
+        np.minimum.at(first, pixels[wins], which[wins])
+    drawn = np.nonzero(first < len(depth))[0]
+    return drawn, first[drawn]
 
 
 def render_points(camera: Camera, points: np.ndarray, colors: np.ndarray, *, radius: int = 1,
@@ -43,19 +47,20 @@ def render_points(camera: Camera, points: np.ndarray, colors: np.ndarray, *, rad
     if len(points) == 0:
         return image
     uv, z = camera.project(points)
-    ok = np.isfinite(uv).all(axis=1) & (z > 0)
+    ok = np.isfinite(uv).all(axis=1) & (z > 0) & (np.abs(uv) < 1e9).all(axis=1)
     uv, z, colors = uv[ok], z[ok], np.asarray(colors, np.uint8).reshape(-1, 3)[ok]
     col = np.floor(uv[:, 0]).astype(np.int64)  # pixel (row r, col c) covers u in [c, c + 1)
     row = np.floor(uv[:, 1]).astype(np.int64)
-    offsets = np.arange(-radius, radius + 1)
-    dr, dc = (a.ravel() for a in np.meshgrid(offsets, offsets, indexing="ij"))
-    rows = (row[:, None] + dr[None]).ravel()
-    cols = (col[:, None] + dc[None]).ravel()
-    which = np.repeat(np.arange(len(z)), len(dr))
-    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-    rows, cols, which = rows[inside], cols[inside], which[inside]
-    pixels, nearest = zbuffer(rows * w + cols, z[which])
-    image.reshape(-1, 3)[pixels] = colors[which[nearest]]
+    offsets = [(dr, dc) for dr in range(-radius, radius + 1) for dc in range(-radius, radius + 1)]
+
+    def splats():  # one batch per offset of the splat
+        for dr, dc in offsets:
+            r, c = row + dr, col + dc
+            inside = np.nonzero((r >= 0) & (r < h) & (c >= 0) & (c < w))[0]
+            yield r[inside] * w + c[inside], inside
+
+    pixels, nearest = zbuffer(splats, z, h * w)
+    image.reshape(-1, 3)[pixels] = colors[nearest]
     return image
 
 
@@ -94,8 +99,9 @@ def top_view(cameras: list[Camera], points: np.ndarray | None, colors: np.ndarra
     if len(pts):
         p = np.floor(to_pixel(pts)).astype(np.int64)
         ok = (p >= 0).all(axis=1) & (p < size).all(axis=1)
-        pixels, nearest = zbuffer(p[ok, 1] * size + p[ok, 0], -(pts[ok] @ up))
-        image.reshape(-1, 3)[pixels] = cols[ok][nearest]
+        inside = np.nonzero(ok)[0]
+        pixels, nearest = zbuffer(lambda: [(p[inside, 1] * size + p[inside, 0], inside)], -(pts @ up), size * size)
+        image.reshape(-1, 3)[pixels] = cols[nearest]
     arrow = 0.06 * (size - 2 * margin) / scale
     for c, centre in zip(cameras, centers):
         p0 = to_pixel(centre[None])[0]

@@ -124,3 +124,11 @@ def test_a_headless_browser_draws_the_report(reconstructed, tmp_path):
     colours = np.unique(image.reshape(-1, 3), axis=0)
     assert len(colours) > 5000  # text alone has a few hundred: the embedded noise photos are drawn
     assert (image < 100).all(axis=2).mean() > 0.001  # and text
+
+
+def test_a_killed_report_write_leaves_nothing_the_next_run_keeps(tmp_path):
+    ws = noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
+    leftover = ws / ".report.abcd1234.tmp.html"  # what utils.atomic_path leaves when killed
+    leftover.write_text("<html>half")
+    write_report(ws, progress=False)
+    assert not leftover.exists() and (ws / "report.html").read_text().endswith("</html>\n")

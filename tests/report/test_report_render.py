@@ -49,8 +49,19 @@ def test_points_behind_the_camera_or_outside_are_not_drawn():
 
 
 def test_zbuffer_keeps_the_smallest_depth_of_each_pixel():
-    pixels, nearest = zbuffer(np.array([5, 3, 5, 3, 7]), np.array([2.0, 1.0, 1.0, 4.0, 9.0]))
+    def one(pixels):
+        return lambda: [(np.array(pixels), np.arange(len(pixels)))]
+
+    pixels, nearest = zbuffer(one([5, 3, 5, 3, 7]), np.array([2.0, 1.0, 1.0, 4.0, 9.0]), 8)
     assert pixels.tolist() == [3, 5, 7] and nearest.tolist() == [1, 2, 4]
+    pixels, nearest = zbuffer(one([2, 2, 2]), np.array([3.0, 1.0, 1.0]), 4)  # a tie: the first
+    assert pixels.tolist() == [2] and nearest.tolist() == [1]
+    # several batches (a splat's offsets): point 1 in two pixels, nearer than point 0 in one
+    def batches():
+        return [(np.array([0, 1]), np.array([0, 1])), (np.array([1, 2]), np.array([0, 1]))]
+
+    pixels, nearest = zbuffer(batches, np.array([5.0, 2.0]), 3)
+    assert pixels.tolist() == [0, 1, 2] and nearest.tolist() == [0, 1, 1]
 
 
 def test_render_camera_keeps_the_aspect_and_the_projection():

@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import workspace as ws
 from ..geometry import Camera
-from ..io.colmap import read_model
+from ..io.colmap import SparseModel, read_model
 from ..io.pfm import read_pfm
 from ..io.ply import read_ply
 from ..utils import CiderError
@@ -28,6 +28,7 @@ logger = logging.getLogger("cider")
 STAGE_ORDER = ("sfm", "adapt", "depth", "fuse", "mesh")
 MESH = "mesh.ply"
 CONFIDENT = 0.8  # the share of pixels at least this confident (fusion's default threshold)
+PAIR_SOURCES = 4  # before depth has run, a view's sources are pair.txt's best this many (depth's default)
 
 
 @dataclass
@@ -77,16 +78,18 @@ def collect(root) -> Facts:
     views = ws.load_views(root)
     records = read_records(root)
     facts = Facts(root=root, views=[], stages=stage_facts(records), warnings=[])
-    facts.inputs, facts.sfm = sfm_facts(root, records.get("sfm"), views)
+    model = read_sparse(root, facts.warnings)
+    facts.inputs, facts.sfm = sfm_facts(records.get("sfm"), model)
     facts.depth = depth_facts(records.get("depth"), views)
     fuse_record = records.get("fuse")
     facts.views = [view_facts(root, v, views, facts.depth, fuse_record, facts.confident_threshold)
                    for v in views]
     facts.fusion = fusion_facts(root, fuse_record)
-    facts.sparse_points, facts.sparse_colors = sparse_points(root)
+    if model is not None:
+        facts.sparse_points, facts.sparse_colors = model.points, model.colors
     facts.cloud = read_cloud(root / ws.FUSED) if facts.fusion else None
     facts.mesh = read_cloud(root / MESH) if (root / MESH).is_file() else None
-    facts.warnings = warnings(facts, records)
+    facts.warnings = warnings(facts, records) + facts.warnings
     return facts
 
 
@@ -113,20 +116,33 @@ def stage_facts(records: dict[str, dict]) -> list[StageFacts]:
     return out
 
 
-def sfm_facts(root: Path, record: dict | None, views: list[ws.View]) -> tuple[dict | None, dict | None]:
-    """(inputs, sfm) from the sfm record and the sparse model; inputs is None without a record."""
+def read_sparse(root: Path, problems: list[str]) -> SparseModel | None:
+    """The sparse model ``sparse/``; None when there is none, or (a line in ``problems``) when
+    it cannot be read."""
+    if not (root / ws.SPARSE).is_dir():
+        return None
+    try:
+        return read_model(root / ws.SPARSE)
+    except CiderError as e:
+        problems.append(f"sparse model not shown: {e}")
+        return None
+
+
+def sfm_facts(record: dict | None, model: SparseModel | None) -> tuple[dict | None, dict | None]:
+    """(inputs, sfm) from the sfm record and the sparse model; inputs is None without a record,
+    sfm None without a model."""
     summary = (record or {}).get("summary") or {}
     inputs = None
     if summary:
         skipped = list(summary.get("images_skipped") or [])
-        inputs = {"found": summary.get("images"), "used": len(summary.get("view_names") or []) or len(views),
+        found = summary.get("images")
+        inputs = {"found": found, "used": None if found is None else found - len(skipped),
                   "skipped": skipped, "image_dir": summary.get("image_dir"),
                   "from_colmap": summary.get("from_colmap"), "cameras_from": summary.get("cameras_from")}
-    if not (root / ws.SPARSE).is_dir():
+    if model is None:
         return inputs, None
-    model = read_model(root / ws.SPARSE)
-    tracks = np.bincount(np.concatenate(model.visibility), minlength=len(model.points)) if model.visibility \
-        else np.zeros(0, int)
+    tracks = (np.bincount(np.concatenate(model.visibility), minlength=len(model.points)) if model.visibility
+              else np.zeros(0, np.int64))
     stats = summary.get("model") or {}
     sfm = {
         "registered": list(model.names),
@@ -158,7 +174,7 @@ def view_facts(root: Path, v: ws.View, views: list[ws.View], depth: dict | None,
         used = select_sources(v.sources, int(s.get("num_views", 5)) - 1,
                               float(s.get("min_source_score", MIN_RELATIVE_SCORE)))
     else:
-        used = [i for i, _ in v.sources[:4]]
+        used = [i for i, _ in v.sources[:PAIR_SOURCES]]
     facts = ViewFacts(v.index, v.name, v.camera, v.image_path, [names[i] for i in used if i in names])
     p = ws.depth_paths(root, v.index)
     facts.depth_png = p["depth_png"] if p["depth_png"].is_file() else None
@@ -180,13 +196,6 @@ def fusion_facts(root: Path, record: dict | None) -> dict | None:
     return {"points": int(summary.get("num_points", 0)), "views_histogram": dict(sorted(hist.items())),
             "views": summary.get("num_views"), "skipped_views": list(summary.get("skipped_views") or []),
             "output": summary.get("output"), "present": (root / ws.FUSED).is_file()}
-
-
-def sparse_points(root: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
-    if not (root / ws.SPARSE).is_dir():
-        return None, None
-    model = read_model(root / ws.SPARSE)
-    return model.points, model.colors
 
 
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray] | None:

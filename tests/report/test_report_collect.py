@@ -8,7 +8,8 @@ import pytest
 from cider_pipeline import workspace
 from cider_pipeline.io.colmap import read_model
 from cider_pipeline.io.pfm import read_pfm
-from cider_pipeline.report.collect import CONFIDENT, collect
+from cider_pipeline.io.ply import read_ply
+from cider_pipeline.report.collect import CONFIDENT, PAIR_SOURCES, collect, read_own_ply
 from cider_pipeline.utils import CiderError
 from cider_pipeline.views import select_sources
 
@@ -50,7 +51,7 @@ def test_stages_that_have_not_run_are_none(workspaces):
     # without depth, a view's sources are pair.txt's best
     views = {v.index: v for v in workspace.load_views(workspaces[0])}
     for v in f.views:
-        assert v.sources == [views[s].name for s, _ in views[v.index].sources[:4]]
+        assert v.sources == [views[s].name for s, _ in views[v.index].sources[:PAIR_SOURCES]]
 
 
 def test_depth_and_fusion_facts_equal_the_records(workspaces):
@@ -84,14 +85,16 @@ def test_the_sfm_record_gives_inputs_and_warnings(workspaces, tmp_path):
     names = workspace.list_view_names(root)
     summary = {"images": 9, "image_dir": "/photos", "view_names": names,
                "images_skipped": [{"name": "cut.jpg", "reason": "not a readable image"}],
-               "unregistered": ["blur.jpg", "far.jpg"], "rejected": [{"index": 7, "name": "x.jpg", "reason": "few points"}],
+               "unregistered": ["blur.jpg", "far.jpg"],
+               "rejected": [{"index": 7, "name": "x.jpg", "reason": "few points"}],
                "model": {"mean_reprojection_error": 0.42}, "other_models": [],
                "stage_times": {"extract": 1.5, "match": 0.5, "total": 2.5}}
     (root / "records").mkdir(exist_ok=True)
     (root / "records" / "sfm.json").write_text(json.dumps({"stage": "sfm", "settings": {"mapper": "incremental"},
                                                            "summary": summary}))
     f = collect(root)
-    assert f.inputs["found"] == 9 and f.inputs["used"] == len(names) and f.inputs["skipped"] == summary["images_skipped"]
+    assert f.inputs["found"] == 9 and f.inputs["used"] == 8
+    assert f.inputs["skipped"] == summary["images_skipped"]
     assert f.sfm["unregistered"] == ["blur.jpg", "far.jpg"] and f.sfm["mean_reprojection_error"] == 0.42
     assert f.warnings == ["photo cut.jpg skipped: not a readable image", "photo blur.jpg not registered by SfM",
                           "photo far.jpg not registered by SfM", "view 7 (x.jpg) rejected: few points"]
@@ -111,9 +114,6 @@ def test_a_folder_that_is_not_a_workspace_is_a_one_line_error(tmp_path):
 
 
 def test_clouds_are_read_in_cider_s_layout_and_a_mesh_through_open3d(workspaces, tmp_path):
-    from cider_pipeline.io.ply import read_ply
-    from cider_pipeline.report.collect import read_own_ply
-
     _, root = workspaces
     points, colors = read_own_ply(root / "fused.ply")
     expected = read_ply(root / "fused.ply")

@@ -55,7 +55,7 @@ def test_the_report_shows_the_records(reconstructed):
     names = workspace.list_view_names(out)
     for h in ("Warnings", "Inputs", "Structure from motion", f"Views ({len(names)})", "Fusion", "Stages"):
         assert f"<h2>{h}</h2>" in page
-    assert f"{sfm['images']} photos found" in text and f"{len(sfm['view_names'])} used, 0 skipped" in text
+    assert f"{sfm['images']} photos found" in text and f"{sfm['images']} used, 0 skipped" in text
     assert f"{sfm['registered']} images registered, 0 not registered; {sfm['num_points']:,} points" in text
     assert f"{fuse['num_points']:,} points from {fuse['num_views']} views" in text
     for k, n in fuse["views_histogram"].items():

@@ -3,8 +3,8 @@
 * :func:`render_points`: a cloud seen through a camera (the package's convention,
   :mod:`cider_pipeline.geometry`): every point projected, drawn as a square splat, the nearest
   point of each pixel kept (a z-buffer; of equally near points the first, every run alike).
-* :func:`top_view`: the cameras and the sparse points from above, orthographic, "up" being
-  the mean of the cameras' up directions (the photos are taken upright).
+* :func:`top_view`: the cameras and the sparse points from above, orthographic, "up" guessed
+  from the cameras (:func:`up_direction`).
 * :func:`thumbnail`: an image shrunk to a given longest side.
 """
 from __future__ import annotations
@@ -51,30 +51,45 @@ def render_points(camera: Camera, points: np.ndarray, colors: np.ndarray, *, rad
     uv, z, colors = uv[ok], z[ok], np.asarray(colors, np.uint8).reshape(-1, 3)[ok]
     col = np.floor(uv[:, 0]).astype(np.int64)  # pixel (row r, col c) covers u in [c, c + 1)
     row = np.floor(uv[:, 1]).astype(np.int64)
-    offsets = [(dr, dc) for dr in range(-radius, radius + 1) for dc in range(-radius, radius + 1)]
-
-    def splats():  # one batch per offset of the splat
-        for dr, dc in offsets:
-            r, c = row + dr, col + dc
-            inside = np.nonzero((r >= 0) & (r < h) & (c >= 0) & (c < w))[0]
-            yield r[inside] * w + c[inside], inside
-
-    pixels, nearest = zbuffer(splats, z, h * w)
+    pixels, nearest = zbuffer(lambda: splats(row, col, h, w, radius), z, h * w)
     image.reshape(-1, 3)[pixels] = colors[nearest]
     return image
 
 
+def splats(row: np.ndarray, col: np.ndarray, h: int, w: int, radius: int):
+    """The batches of :func:`zbuffer` for square splats around pixels (row, col) of an h x w
+    image: one per offset of the splat, the pixels inside the image."""
+    for dr in range(-radius, radius + 1):
+        for dc in range(-radius, radius + 1):
+            r, c = row + dr, col + dc
+            inside = np.nonzero((r >= 0) & (r < h) & (c >= 0) & (c < w))[0]
+            yield r[inside] * w + c[inside], inside
+
+
 def up_direction(cameras: list[Camera]) -> np.ndarray:
-    """The mean of the cameras' up directions (world), unit; +z when they cancel out."""
-    up = -np.mean([c.R[1] for c in cameras], axis=0) if cameras else np.zeros(3)
-    n = np.linalg.norm(up)
-    return up / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
+    """The world's up, unit, as COLMAP's model aligner guesses it: the normal of the plane the
+    camera centres lie in (a ring, an orbit, a walk on flat ground), turned to the side the
+    cameras' image up points to and away from where they look (they tend to look down); when
+    the centres do not span a plane, the mean of the cameras' image up directions; +z when
+    those cancel out."""
+    if not cameras:
+        return np.array([0.0, 0.0, 1.0])
+    image_up = -np.mean([c.R[1] for c in cameras], axis=0)
+    looking = np.mean([c.viewing_direction for c in cameras], axis=0)
+    centres = np.array([c.center for c in cameras])
+    if len(cameras) >= 3:
+        _, sv, vt = np.linalg.svd(centres - centres.mean(axis=0), full_matrices=False)
+        if sv[1] > 1e-9 and sv[2] < 0.5 * sv[1]:  # the centres span a plane
+            normal = vt[2]
+            return normal if normal @ image_up - normal @ looking >= 0 else -normal
+    n = np.linalg.norm(image_up)
+    return image_up / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
 def top_view(cameras: list[Camera], points: np.ndarray | None, colors: np.ndarray | None, *,
              size: int = 480, margin: int = 16) -> np.ndarray:
-    """size x size RGB: the sparse points (their colours; the highest of each pixel drawn) and
-    the cameras (red dots, a line along each viewing direction) seen from above."""
+    """size x size RGB: the sparse points (3 x 3 splats of their colours; the highest of each
+    pixel drawn) and the cameras (red dots, a line along each viewing direction) seen from above."""
     up = up_direction(cameras)
     a = np.cross(up, [1.0, 0.0, 0.0])
     if np.linalg.norm(a) < 1e-6:
@@ -98,9 +113,7 @@ def top_view(cameras: list[Camera], points: np.ndarray | None, colors: np.ndarra
     image[:] = BACKGROUND
     if len(pts):
         p = np.floor(to_pixel(pts)).astype(np.int64)
-        ok = (p >= 0).all(axis=1) & (p < size).all(axis=1)
-        inside = np.nonzero(ok)[0]
-        pixels, nearest = zbuffer(lambda: [(p[inside, 1] * size + p[inside, 0], inside)], -(pts @ up), size * size)
+        pixels, nearest = zbuffer(lambda: splats(p[:, 1], p[:, 0], size, size, 1), -(pts @ up), size * size)
         image.reshape(-1, 3)[pixels] = cols[nearest]
     arrow = 0.06 * (size - 2 * margin) / scale
     for c, centre in zip(cameras, centers):

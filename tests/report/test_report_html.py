@@ -132,3 +132,15 @@ def test_a_killed_report_write_leaves_nothing_the_next_run_keeps(tmp_path):
     leftover.write_text("<html>half")
     write_report(ws, progress=False)
     assert not leftover.exists() and (ws / "report.html").read_text().endswith("</html>\n")
+
+
+def test_a_mesh_beside_the_cloud_gets_its_own_renders(tmp_path):
+    ws = noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(5000, 3))
+    write_ply(ws / "mesh.ply", d / np.linalg.norm(d, axis=1, keepdims=True),  # vertices on the unit sphere
+              rng.integers(0, 255, (5000, 3), dtype=np.uint8))
+    write_report(ws, progress=False)
+    page = (ws / "report.html").read_text()
+    assert "<h2>Mesh</h2>" in page and "mesh.ply: 5,000 vertices" in page
+    assert len(images_of(page)) == 6 + 1 + 3  # photos, top view, three renders of the mesh

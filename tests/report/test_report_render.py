@@ -2,7 +2,8 @@
 import numpy as np
 
 from cider_pipeline.geometry import Camera, look_at
-from cider_pipeline.report.render import BACKGROUND, render_camera, render_points, thumbnail, top_view, zbuffer
+from cider_pipeline.report.render import (BACKGROUND, render_camera, render_points, thumbnail, top_view, up_direction,
+                                          zbuffer)
 
 RED, GREEN = (255, 0, 0), (0, 255, 0)
 
@@ -73,16 +74,34 @@ def test_render_camera_keeps_the_aspect_and_the_projection():
     assert np.allclose(uv_small, uv * 0.2)
 
 
-def test_top_view_draws_the_cameras_and_the_points_from_above():
+def ring(n=8, roll=0.0, arc=2 * np.pi, height=1.0):
+    """Cameras on a ring at ``height`` over the origin looking at it, rolled about their axes."""
     cams = []
-    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
-        R, t = look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 1.0]), np.zeros(3))
-        cams.append(Camera(np.array([[50.0, 0, 20], [0, 50, 15], [0, 0, 1]]), R, t, 40, 30))
+    c, s = np.cos(roll), np.sin(roll)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    for a in np.linspace(0, arc, n, endpoint=False):
+        R, t = look_at(np.array([3 * np.cos(a), 3 * np.sin(a), height]), np.zeros(3))
+        cams.append(Camera(np.array([[50.0, 0, 20], [0, 50, 15], [0, 0, 1]]), Rz @ R, Rz @ t, 40, 30))
+    return cams
+
+
+def test_up_is_the_normal_of_the_cameras_ring_whichever_way_the_photos_are_turned():
+    for roll in (0.0, np.pi / 2, -np.pi / 2, 0.3):  # upright, on either side, tilted (not upside down)
+        assert np.allclose(up_direction(ring(roll=roll)), [0, 0, 1], atol=1e-9)
+    assert np.allclose(up_direction(ring(arc=np.pi / 2, roll=np.pi / 2)), [0, 0, 1], atol=1e-9)
+    # cameras on a line (a walk): their image up
+    line = [Camera(np.eye(3), look_at(np.array([x, -3.0, 0]), np.array([x, 0, 0]))[0],
+                   look_at(np.array([x, -3.0, 0]), np.array([x, 0, 0]))[1], 40, 30) for x in range(4)]
+    assert np.allclose(up_direction(line), [0, 0, 1], atol=1e-9)
+
+
+def test_top_view_draws_the_cameras_and_the_points_from_above():
+    cams = ring()
     pts = np.array([[0, 0, 0.0], [0, 0, 0.5]])  # one above the other: the higher one is seen
     image = top_view(cams, pts, np.array([GREEN, (0, 0, 255)], np.uint8), size=200)
     assert image.shape == (200, 200, 3)
     blue = np.argwhere((image == (0, 0, 255)).all(axis=2))
-    assert len(blue) == 1 and abs(blue[0] - 100).max() <= 1  # the centre of the ring, drawn on top
+    assert len(blue) == 9 and abs(blue.mean(axis=0) - 100).max() <= 1  # the centre of the ring, drawn on top
     assert not (image == GREEN).all(axis=2).any()
     red = np.argwhere((image[..., 0] > 150) & (image[..., 1] < 80) & (image[..., 2] < 80))
     assert len(red) > 8 * 9 and np.ptp(red, axis=0).min() > 150  # the ring of cameras spans the picture

@@ -70,6 +70,7 @@ class Facts:
     sparse_colors: np.ndarray | None = None
     cloud: tuple[np.ndarray, np.ndarray] | None = None  # fused.ply: points, colours
     mesh: tuple[np.ndarray, np.ndarray] | None = None  # mesh.ply's vertices, colours
+    mesh_triangles: int | None = None  # what the mesh record says
 
 
 def collect(root) -> Facts:
@@ -89,6 +90,7 @@ def collect(root) -> Facts:
         facts.sparse_points, facts.sparse_colors = model.points, model.colors
     facts.cloud = read_cloud(root / ws.FUSED) if facts.fusion else None
     facts.mesh = read_cloud(root / MESH) if (root / MESH).is_file() else None
+    facts.mesh_triangles = (records.get("mesh") or {}).get("num_triangles")
     facts.warnings = warnings(facts, records) + facts.warnings
     return facts
 

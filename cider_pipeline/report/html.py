@@ -178,7 +178,8 @@ def fusion(f: Facts, renders: list) -> str:
 def mesh(f: Facts, renders: list) -> str:
     if f.mesh is None:
         return ""
-    out = [f"<h2>Mesh</h2><p>mesh.ply: {len(f.mesh[0]):,} vertices (drawn as points).</p>"]
+    triangles = f", {f.mesh_triangles:,} triangles" if isinstance(f.mesh_triangles, int) else ""
+    out = [f"<h2>Mesh</h2><p>mesh.ply: {len(f.mesh[0]):,} vertices{triangles} (drawn as points).</p>"]
     if renders:
         out.append("<div class=\"pics\">" + "".join(figure(uri, cap) for cap, uri in renders) + "</div>")
     return "".join(out)

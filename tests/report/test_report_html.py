@@ -140,7 +140,10 @@ def test_a_mesh_beside_the_cloud_gets_its_own_renders(tmp_path):
     d = rng.normal(size=(5000, 3))
     write_ply(ws / "mesh.ply", d / np.linalg.norm(d, axis=1, keepdims=True),  # vertices on the unit sphere
               rng.integers(0, 255, (5000, 3), dtype=np.uint8))
+    (ws / "records").mkdir(exist_ok=True)
+    (ws / "records" / "mesh.json").write_text('{"stage": "mesh", "num_triangles": 9996, "time_s": 1.5}')
     write_report(ws, progress=False)
     page = (ws / "report.html").read_text()
-    assert "<h2>Mesh</h2>" in page and "mesh.ply: 5,000 vertices" in page
+    assert "<h2>Mesh</h2>" in page and "mesh.ply: 5,000 vertices, 9,996 triangles" in page
+    assert re.search(r"<td>mesh</td><td class=\"n\">1.5 s</td>", page)
     assert len(images_of(page)) == 6 + 1 + 3  # photos, top view, three renders of the mesh

@@ -33,7 +33,7 @@ NUM_RENDERS = 3
 def main(workspace_dir, *, output=None, progress: bool = True) -> dict:
     """Write the report of the workspace ``workspace_dir`` to ``output`` (default
     ``OUT/report.html``).  Returns ``output``, ``bytes``, ``views``, ``sections`` (the stages
-    the report found records of) and ``seconds``.  CiderError (one line) for a folder that is
+    the report found records of), ``warnings`` (how many) and ``seconds``.  CiderError (one line) for a folder that is
     not a workspace."""
     t0 = time.perf_counter()
     root = Path(workspace_dir)

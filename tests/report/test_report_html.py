@@ -11,9 +11,12 @@ import numpy as np
 import pytest
 
 from cider_pipeline import workspace
+from cider_pipeline.geometry import Camera
 from cider_pipeline.io.images import write_image
 from cider_pipeline.io.ply import write_ply
 from cider_pipeline.report import main as write_report
+from cider_pipeline.report.collect import Facts, ViewFacts
+from cider_pipeline.report.html import page
 
 from conftest import noise_workspace, ring_cameras, run
 
@@ -147,3 +150,11 @@ def test_a_mesh_beside_the_cloud_gets_its_own_renders(tmp_path):
     assert "<h2>Mesh</h2>" in page and "mesh.ply: 5,000 vertices, 9,996 triangles" in page
     assert re.search(r"<td>mesh</td><td class=\"n\">1.5 s</td>", page)
     assert len(images_of(page)) == 6 + 1 + 3  # photos, top view, three renders of the mesh
+
+
+def test_names_from_the_workspace_are_escaped(tmp_path):
+    cam = Camera(np.eye(3), np.eye(3), np.zeros(3), 4, 3)
+    v = ViewFacts(0, '<blink>"x"&.png', cam, tmp_path / "x.png", ['<marquee>src'])
+    text = page(Facts(root=tmp_path, views=[v], stages=[], warnings=["photo <script>.jpg skipped"]), {})
+    assert "<blink" not in text and "<marquee" not in text and "<script" not in text
+    assert "&lt;blink&gt;&quot;x&quot;&amp;.png" in text and "photo &lt;script&gt;.jpg skipped" in text

@@ -315,7 +315,7 @@ def test_calibration_term_ties_the_confidence_to_the_starting_network(scene_ws, 
 
 def test_reconstruct_adapt_runs_adapt_between_sfm_and_depth(tmp_path, monkeypatch):
     from cli.main import cli
-    from cider_pipeline import fuse, sfm
+    from cider_pipeline import fuse, report, sfm
 
     calls = []
     monkeypatch.setattr(sfm, "main", lambda *a, **k: calls.append("sfm") or {"images": 3, "registered": 3})
@@ -326,11 +326,13 @@ def test_reconstruct_adapt_runs_adapt_between_sfm_and_depth(tmp_path, monkeypatc
         "computed": 3, "skipped": 0, "method": "cider", "device": "cpu", "num_depths": 8, "num_views": 3,
         "max_size": 64, "weights": "adapted"})
     monkeypatch.setattr(fuse, "main", lambda *a, **k: calls.append("fuse") or {"num_points": 1, "output": "p"})
+    monkeypatch.setattr(report, "main", lambda *a, **k: calls.append("report") or {
+        "output": "r", "bytes": 1, "views": 3, "warnings": 0})
     r = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "p"), str(tmp_path / "o"), "--adapt",
                                  "--adapt-preset", "fast"])
     assert r.exit_code == 0, r.output
-    assert calls == ["sfm", ("adapt", "fast"), "depth", "fuse"]
+    assert calls == ["sfm", ("adapt", "fast"), "depth", "fuse", "report"]
     assert "adapted weights written" in r.output and "adapt" in r.output.splitlines()[-1]
     calls.clear()
     r = CliRunner().invoke(cli, ["reconstruct", str(tmp_path / "p"), str(tmp_path / "o")])
-    assert r.exit_code == 0 and calls == ["sfm", "depth", "fuse"]
+    assert r.exit_code == 0 and calls == ["sfm", "depth", "fuse", "report"]

@@ -225,6 +225,11 @@ def write_colmap_configs(root: Path, views: list[ws.View], num_sources: int) -> 
     atomic_write_text(root / ws.STEREO / "patch-match.cfg", "\n".join(lines) + "\n")
 
 
+def _without_color(recorded: dict | None) -> dict:
+    """A view's recorded files less its colour map, which a rerun makes again on its own."""
+    return {k: f for k, f in (recorded or {}).items() if not k.endswith("_color.png")}
+
+
 def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int], root: Path) -> str:
     """A fingerprint of everything a view's depth depends on: settings, images, cameras."""
     parts = dict(settings)
@@ -319,8 +324,8 @@ def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tup
             continue
         key = view_key(stage.settings, by_index, v.index, srcs, stage.root)
         p = ws.depth_paths(stage.root, v.index)
-        if stage.item_up_to_date(done, v.index, key) and not stage.damaged(written.get(str(v.index))) \
-                and all(p[k].exists() for k in ("depth", "conf", "cam")):
+        intact = not stage.damaged(_without_color(written.get(str(v.index))))
+        if stage.item_up_to_date(done, v.index, key) and intact and all(p[k].exists() for k in ("depth", "conf", "cam")):
             skipped.append(v.index)
         else:
             todo.append((v, srcs, key))
@@ -407,10 +412,14 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
             for i in list(cache):  # keep the cache small: images of nearby views are reused
                 if i not in [v.index] + srcs:
                     del cache[i]
-        stage.write_record(settings=stage.settings, views=done, outputs=written)
-        for i in skipped:  # up to date, but without a colour map (made by an older cider): add it
-            if not ws.depth_paths(root, i)["color"].exists():
+        for i in skipped:  # a colour map missing or damaged (it only resamples the photo): made again alone
+            color = ws.depth_paths(root, i)["color"]
+            recorded = {k: f for k, f in (written.get(str(i)) or {}).items() if k.endswith("_color.png")}
+            if not color.exists() or stage.damaged(recorded):
                 write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
+                if str(i) in written:
+                    written[str(i)].update(stage.fingerprints([color]))
+        stage.write_record(settings=stage.settings, views=done, outputs=written)
         write_colmap_configs(root, views, c["num_views"] - 1)
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),

@@ -237,6 +237,8 @@ def test_a_damaged_finished_map_is_found_and_recomputed_to_the_same_bytes(tiny_w
     code, out = run("check", root)
     assert code == 1 and f"depth/{target.name}" in out
     code, out = run(*args)
-    assert code == 0 and "1 views computed" in out and f"depth/{target.name}" in out  # named in a warning
+    # named in a warning; a colour map (a resampled photo) is made again alone, the maps with the view
+    assert code == 0 and ("0" if kind == "color" else "1") + " views computed" in out
+    assert damage == "deleted" or f"depth/{target.name}" in out
     assert target.read_bytes() == original
     assert run("check", root) == (0, run("check", root)[1]) and "is intact" in run("check", root)[1]

@@ -110,8 +110,9 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     output = root / ws.FUSED if output is None else Path(output)
     with running(root, create=False):
         present, missing = _views_with_depth(root)
-        require_intact(root, "depth", [ws.depth_paths(root, v.index)[k] for v in present
-                                       for k in ("depth", "conf", "cam", "color")])
+        # the colour maps too where they exist (a missing one: the colours come from the photo)
+        require_intact(root, "depth", [p for v in present for k, p in ws.depth_paths(root, v.index).items()
+                                       if k in ("depth", "conf", "cam") or (k == "color" and p.exists())])
         mask_files = _mask_files(masks, present)
         run = Stage(root, "fuse", settings=ws.record_settings(settings, _RECORDED_SINCE),
                     inputs=_fingerprints(root, present, mask_files), overwrite=overwrite)

@@ -419,7 +419,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
                 write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
                 if str(i) in written:
                     written[str(i)].update(stage.fingerprints([color]))
-        stage.write_record(settings=stage.settings, views=done, outputs=written, time_s=round(time.time() - t0, 3))
+        stage.write_record(settings=stage.settings, views=done, outputs=written)
         write_colmap_configs(root, views, c["num_views"] - 1)
     return {
         "views": len(views), "computed": len(todo), "skipped": len(skipped),

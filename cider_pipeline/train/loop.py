@@ -26,6 +26,7 @@ import json
 import logging
 import random
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -193,14 +194,39 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     weights (and of batch norm's running statistics), ``a <- ema * a + (1 - ema) * w`` after each
     step, instead of the last step's weights; kept in ``last.pt`` for ``--resume``.
     """
+    c = _settings(conf, {"iterations": iterations, "num_depths": num_depths, "crop": crop,
+                         "batch_size": batch_size, "optimizer": optimizer, "lr": lr,
+                         "num_scenes": num_scenes},
+                  variant=variant, seed=seed, data=data, ema=ema, self_supervised=self_supervised,
+                  self_every=self_every, self_weight=self_weight,
+                  self_sparse_weight=self_sparse_weight, real_val=real_val)
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    dev = pick_device(device)
+    seed_everything(seed)
+    train_set, val = _datasets(run, data, c, seed, progress)
+    real = _self_supervised_data(self_supervised, c)
+    val.real_samples = _real_validation_samples(real_val, c, seed)
+    t = _build_training(c, variant, init_checkpoint, ema, dev)
+    it, best = _resume_or_start(run, t, c, seed, resume)
+    with open(run / "log.jsonl", "a") as log:
+        t_start = time.time()
+        it, best = _train(run, t, train_set, val, real, c, seed, it, best, log, t_start, dev,
+                          progress, max_minutes)
+        best, final = _finish(run, t, val, c, it, best, log, dev)
+    return {"iterations": it, "best_val_within_1": best, "final_val": final,
+            "seconds": time.time() - t_start, "run": str(run)}
 
 
+def _settings(conf: str, overrides: dict, *, variant: str, seed: int, data: str, ema: float,
+              self_supervised, self_every: int, self_weight: float, self_sparse_weight: float,
+              real_val) -> dict:
+    """The preset ``conf`` with the given overrides and the run's options (recorded in
+    ``last.pt`` and ``best.pt``)."""
     if conf not in confs:
         raise CiderError(f"unknown training preset {conf!r} (choose from {', '.join(confs)})")
     c = dict(confs[conf])
-    for k, v in (("iterations", iterations), ("num_depths", num_depths), ("crop", crop),
-                 ("batch_size", batch_size), ("optimizer", optimizer), ("lr", lr),
-                 ("num_scenes", num_scenes)):
+    for k, v in overrides.items():
         if v is not None:
             c[k] = v
     c["variant"], c["seed"], c["data"] = variant, seed, data
@@ -214,25 +240,41 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         c["self_sparse_weight"] = float(self_sparse_weight)
         if c["self_every"] < 1 or c["self_weight"] < 0:
             raise CiderError("--self-every must be >= 1 and --self-weight >= 0")
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    dev = pick_device(device)
-    seed_everything(seed)
+    if real_val:
+        c["real_val"] = [str(p) for p in real_val]
+    return c
 
+
+@dataclass
+class _Validation:
+    """What a validation runs on: the synthetic (or MVSNet) validation loader, and the held-out
+    real workspaces' samples (``--real-val``) as (path, settings, samples)."""
+    loader: torch.utils.data.DataLoader | None = None
+    real_samples: list = field(default_factory=list)
+
+    def __bool__(self) -> bool:
+        return self.loader is not None or bool(self.real_samples)
+
+
+def _datasets(run: Path, data: str, c: dict, seed: int, progress: bool):
+    """The training set (random crops, augmented) and the validation (full images)."""
     train_dir, val_dir = _prepare_data(run, data, c, seed, progress)
     train_set = MVSDataset(train_dir, num_views=c["num_views"], num_depths=c["num_depths"],
                            crop=tuple(c["crop"]), augment=True, seed=seed)
     if len(train_set) == 0:
         raise CiderError(f"{train_dir}: no training samples")
-    val_loader = None
+    val = _Validation()
     if val_dir is not None:
         val_set = MVSDataset(val_dir, num_views=c["num_views"], num_depths=c["num_depths"],
                              crop=None, augment=False, seed=seed)
-        val_loader = torch.utils.data.DataLoader(val_set, batch_size=1, shuffle=False)
+        val.loader = torch.utils.data.DataLoader(val_set, batch_size=1, shuffle=False)
+    return train_set, val
 
+
+def _self_supervised_data(self_supervised, c: dict) -> list:
+    """The real workspaces whose crops give the self-supervised batches (none without the option)."""
     real = []
     if self_supervised:
-
         ac = dict(REAL_DATA_DEFAULTS, crop=list(c["crop"]), num_views=c["num_views"],
                   sparse=c["self_sparse_weight"])
         for p in self_supervised:
@@ -240,30 +282,40 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
             if len(d.usable) == 0:
                 raise CiderError(f"{p}: no view with overlapping sources for self-supervised batches")
             real.append(d)
+    return real
 
+
+def _real_validation_samples(real_val, c: dict, seed: int) -> list:
+    """(path, settings, samples) of each ``--real-val`` workspace: 2 crops per usable view."""
     real_samples = []
     if real_val:
-
-        c["real_val"] = [str(p) for p in real_val]
         rc = dict(REAL_DATA_DEFAULTS, num_views=c["num_views"], num_depths=REAL_VAL_NUM_DEPTHS)
         for p in real_val:
             d = AdaptData(Path(p), rc)
             if len(d.usable) == 0:
                 raise CiderError(f"{p}: no view with overlapping sources for --real-val")
             real_samples.append((str(p), rc, d.validation_samples(sorted(d.usable), 2, seed)))
+    return real_samples
 
-    def validation() -> tuple[dict, float]:
-        """The synthetic validation, the real one, and the score that picks best.pt (of the
-        judged weights: the moving average with ``ema``, else the last step's)."""
-        v = evaluate(judged, val_loader, c["num_depths"], dev) if val_loader is not None else {}
-        if not real_samples:
-            return {"val": v}, v.get("within_1", float("-inf"))
 
-        rv = {p: validate(judged, smp, rc, dev) for p, rc, smp in real_samples}
-        n = sum(r["keypoints"] for r in rv.values())
-        score = sum(r["keypoint_within_1"] * r["keypoints"] for r in rv.values() if r["keypoints"]) / max(n, 1)
-        return {"val": v, "real_val": rv, "real_val_within_1": score}, score
+@dataclass
+class _Training:
+    """The model, its optimizer and learning-rate schedule, and its moving average (``--ema``)."""
+    config: ModelConfig
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.StepLR
+    shadow: torch.nn.Module | None
+    ema: float
 
+    @property
+    def judged(self) -> torch.nn.Module:
+        """The weights that are validated and written: the moving average with ``ema``, else the model."""
+        return self.model if self.shadow is None else self.shadow
+
+
+def _build_training(c: dict, variant: str, init_checkpoint, ema: float, dev) -> _Training:
+    """A fresh model (or one started from ``init_checkpoint``), its optimizer, schedule and average."""
     config = PRESETS[variant]
     model = CIDER(config)
     if init_checkpoint is not None:
@@ -271,111 +323,156 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
         model.load_state_dict(init.state_dict())
     model = model.to(dev)
     opt = _make_optimizer(c["optimizer"], model.parameters(), c["lr"])
-    shadow = None
-    if ema:
-
-
-        shadow = copy.deepcopy(model)
-    judged = model if shadow is None else shadow  # the weights that are validated and written
+    shadow = copy.deepcopy(model) if ema else None
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c["lr_decay_every"], gamma=c["lr_decay"])
-    it, best = 0, float("-inf")
+    return _Training(config, model, opt, sched, shadow, ema)
+
+
+def _resume_or_start(run: Path, t: _Training, c: dict, seed: int, resume: bool) -> tuple[int, float]:
+    """The iteration and best validation score to start from: those of ``last.pt`` (with its
+    model, optimizer, schedule, average and RNG states) on ``resume``, else 0 and -inf."""
     last = run / "last.pt"
     if resume and last.exists():
         state = torch.load(last, map_location="cpu", weights_only=True)
         if state.get("format") != "cider-train-state":
             raise CiderError(f"{last}: not a training state file")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
+        t.model.load_state_dict(state["model"])
+        t.opt.load_state_dict(state["optimizer"])
+        t.sched.load_state_dict(state["scheduler"])
         it, best = int(state["iteration"]), float(state["best_val"])
         if state["settings"].get("real_val") != c.get("real_val"):
             best = float("-inf")  # best.pt is now chosen by another yardstick: start its comparison afresh
             logger.info("resuming with other --real-val workspaces: best.pt is chosen afresh")
-        if shadow is not None and "ema_model" in state:
-            shadow.load_state_dict(state["ema_model"])
-        elif shadow is not None:
-            shadow.load_state_dict(state["model"])  # the run had no average: it starts here
+        if t.shadow is not None and "ema_model" in state:
+            t.shadow.load_state_dict(state["ema_model"])
+        elif t.shadow is not None:
+            t.shadow.load_state_dict(state["model"])  # the run had no average: it starts here
         torch.set_rng_state(state["torch_rng"])
         np.random.seed((seed + it) % (2 ** 32))
         random.seed(seed + it)
         logger.info("resuming %s at iteration %d", run, it)
-    elif last.exists() and not resume:
+        return it, best
+    if last.exists():
         raise CiderError(f"{run}: holds an earlier run (last.pt); pass --resume to continue it "
                          "or choose another folder")
+    return 0, float("-inf")
 
+
+def _train(run: Path, t: _Training, train_set, val: _Validation, real: list, c: dict, seed: int,
+           it: int, best: float, log, t_start: float, dev, progress: bool,
+           max_minutes: float | None) -> tuple[int, float]:
+    """Step from iteration ``it`` to ``c["iterations"]`` (or until ``max_minutes``), logging,
+    validating and saving ``last.pt`` on their schedules; returns the iteration and best score."""
     gen = torch.Generator().manual_seed(seed + it)
     loader = torch.utils.data.DataLoader(train_set, batch_size=c["batch_size"], shuffle=True,
                                          drop_last=True, generator=gen, num_workers=0)
-    log = open(run / "log.jsonl", "a")
-    t_start = time.time()
-    model.train()
+    t.model.train()
     bar = tqdm(total=c["iterations"], initial=it, desc="train", unit="it", disable=not progress)
     stop = False
     loss_avg = None
     while it < c["iterations"] and not stop:
         for b in loader:
-            D = random.choice(c["depth_choices"]) if c.get("depth_choices") else c["num_depths"]
-            out = model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
-                        b["depth_min"].to(dev), b["depth_max"].to(dev), D)
-            gt, mask = b["depth_gt"].to(dev), b["mask"].to(dev)
-            if mask.sum() == 0:
+            step = _train_step(t, b, real, c, seed, it, dev)
+            if step is None:
                 continue
-            if c["normalize_loss"]:
-                scale = (b["depth_max"] - b["depth_min"]).to(dev).float().view(-1, 1, 1)
-                loss, _ = cider_loss([d / scale for d in out["depths"]], gt / scale, mask)
-            else:
-                loss, _ = cider_loss(out["depths"], gt, mask)
-            ss_terms = None
-            if real and (it + 1) % c["self_every"] == 0:
-                loss_ss, ss_terms = _self_supervised_loss(model, real, seed, it, D, dev)
-                loss = loss + c["self_weight"] * loss_ss
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            if shadow is not None:
-                update_ema(shadow, model, ema, buffers=True)  # training moves batch norm's statistics
             it += 1
             bar.update(1)
-            lv = float(loss.detach())
-            loss_avg = lv if loss_avg is None else 0.95 * loss_avg + 0.05 * lv
-            if it % c["log_every"] == 0:
-                m = depth_metrics(out["depth"].detach().cpu(), gt.cpu(), mask.cpu())
-                rec = {"iter": it, "loss": lv, "loss_ema": loss_avg, "lr": sched.get_last_lr()[0],
-                       "within_1": m["within_1"], "abs_rel_median": m["rel_median"],
-                       "elapsed_s": time.time() - t_start}
-                if ss_terms is not None:
-                    rec["self_supervised"] = ss_terms
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-                bar.set_postfix(loss=f"{loss_avg:.4f}", w1=f"{m['within_1']:.2f}")
-            if (val_loader is not None or real_samples) and it % c["val_every"] == 0:
-                rec, score = validation()
-                log.write(json.dumps({"iter": it, **rec}) + "\n")
-                log.flush()
-                if score > best:
-                    best = score
-                    save_checkpoint(run / "best.pt", judged, config,
-                                    {"iteration": it, **rec, "settings": json.loads(json.dumps(c))})
+            loss_avg = _log_step(log, bar, step, t, c, it, loss_avg, t_start)
+            if val and it % c["val_every"] == 0:
+                best = _validate_and_keep_best(run, t, val, c, it, best, log, dev)
             if it % c["save_every"] == 0:
-                _save_state(last, model, config, opt, sched, it, best, c, shadow)
+                _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
             if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
                 stop = True
             if it >= c["iterations"] or stop:
                 break
     bar.close()
-    _save_state(last, model, config, opt, sched, it, best, c, shadow)
-    final, score = validation() if (val_loader is not None or real_samples) else ({}, float("-inf"))
+    return it, best
+
+
+def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, dev) -> dict | None:
+    """One optimizer step on batch ``b`` (every ``self_every``-th adds the self-supervised loss of
+    a real crop) and the average's update; None when the batch has no valid pixel."""
+    D = random.choice(c["depth_choices"]) if c.get("depth_choices") else c["num_depths"]
+    out = t.model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
+                  b["depth_min"].to(dev), b["depth_max"].to(dev), D)
+    gt, mask = b["depth_gt"].to(dev), b["mask"].to(dev)
+    if mask.sum() == 0:
+        return None
+    if c["normalize_loss"]:
+        scale = (b["depth_max"] - b["depth_min"]).to(dev).float().view(-1, 1, 1)
+        loss, _ = cider_loss([d / scale for d in out["depths"]], gt / scale, mask)
+    else:
+        loss, _ = cider_loss(out["depths"], gt, mask)
+    ss_terms = None
+    if real and (it + 1) % c["self_every"] == 0:
+        loss_ss, ss_terms = _self_supervised_loss(t.model, real, seed, it, D, dev)
+        loss = loss + c["self_weight"] * loss_ss
+    t.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    t.opt.step()
+    t.sched.step()
+    if t.shadow is not None:
+        update_ema(t.shadow, t.model, t.ema, buffers=True)  # training moves batch norm's statistics
+    return {"loss": float(loss.detach()), "depth": out["depth"], "gt": gt, "mask": mask,
+            "self_supervised": ss_terms}
+
+
+def _log_step(log, bar, step: dict, t: _Training, c: dict, it: int, loss_avg: float | None,
+              t_start: float) -> float:
+    """The loss's running average; every ``log_every``-th iteration, a log line and the bar's figures."""
+    lv = step["loss"]
+    loss_avg = lv if loss_avg is None else 0.95 * loss_avg + 0.05 * lv
+    if it % c["log_every"] == 0:
+        m = depth_metrics(step["depth"].detach().cpu(), step["gt"].cpu(), step["mask"].cpu())
+        rec = {"iter": it, "loss": lv, "loss_ema": loss_avg, "lr": t.sched.get_last_lr()[0],
+               "within_1": m["within_1"], "abs_rel_median": m["rel_median"],
+               "elapsed_s": time.time() - t_start}
+        if step["self_supervised"] is not None:
+            rec["self_supervised"] = step["self_supervised"]
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        bar.set_postfix(loss=f"{loss_avg:.4f}", w1=f"{m['within_1']:.2f}")
+    return loss_avg
+
+
+def _validation(t: _Training, val: _Validation, c: dict, dev) -> tuple[dict, float]:
+    """The synthetic validation, the real one, and the score that picks best.pt (of the judged weights)."""
+    v = evaluate(t.judged, val.loader, c["num_depths"], dev) if val.loader is not None else {}
+    if not val.real_samples:
+        return {"val": v}, v.get("within_1", float("-inf"))
+    rv = {p: validate(t.judged, smp, rc, dev) for p, rc, smp in val.real_samples}
+    n = sum(r["keypoints"] for r in rv.values())
+    score = sum(r["keypoint_within_1"] * r["keypoints"] for r in rv.values() if r["keypoints"]) / max(n, 1)
+    return {"val": v, "real_val": rv, "real_val_within_1": score}, score
+
+
+def _validate_and_keep_best(run: Path, t: _Training, val: _Validation, c: dict, it: int, best: float,
+                            log, dev) -> float:
+    """Validate, log it, and write ``best.pt`` when the score beats ``best``; returns the best score."""
+    rec, score = _validation(t, val, c, dev)
+    log.write(json.dumps({"iter": it, **rec}) + "\n")
+    log.flush()
+    if score > best:
+        best = score
+        save_checkpoint(run / "best.pt", t.judged, t.config,
+                        {"iteration": it, **rec, "settings": json.loads(json.dumps(c))})
+    return best
+
+
+def _finish(run: Path, t: _Training, val: _Validation, c: dict, it: int, best: float, log,
+            dev) -> tuple[float, dict]:
+    """Save ``last.pt``, validate the final weights and write ``best.pt`` when they beat ``best``
+    (or nothing validates, or none exists yet); returns the best score and the final validation."""
+    _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
+    final, score = _validation(t, val, c, dev) if val else ({}, float("-inf"))
     if final:
         log.write(json.dumps({"iter": it, **final}) + "\n")
     if not final or score > best or not (run / "best.pt").exists():
         best = score if final else best
-        save_checkpoint(run / "best.pt", judged, config,
+        save_checkpoint(run / "best.pt", t.judged, t.config,
                         {"iteration": it, **final, "settings": json.loads(json.dumps(c))})
-    final = final.get("val", {})
-    log.close()
-    return {"iterations": it, "best_val_within_1": best, "final_val": final,
-            "seconds": time.time() - t_start, "run": str(run)}
+    return best, final.get("val", {})
 
 
 def export_last(run_dir, output) -> dict:

@@ -112,7 +112,10 @@ def one_try(base: Path, state: dict, stage: str, sig: str, delay: float, work: P
     expected = {0} | ({-signal.SIGKILL} if sig == "KILL" else {130})
     # a signal in the interpreter's own start-up (site, the editable install's finder), before
     # cider's entry point has run and set its handlers: Python's default reply, not cider's
-    startup = code not in expected and "cli/entry.py" not in err and "<frozen site>" in err
+    # (a traceback through <frozen site>, or killed by the signal with nothing printed: Python had
+    # not yet installed even its own SIGINT handler)
+    startup = code not in expected and "cli/entry.py" not in err and (
+        "<frozen site>" in err or (code in (-signal.SIGINT, -signal.SIGTERM) and not err.strip()))
     r = {"stage": stage, "signal": sig, "delay_s": round(delay, 3), "exit": code,
          "crash": code not in expected and not startup, "startup": startup, "finished_first": finished_first}
     if r["crash"]:

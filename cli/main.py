@@ -76,10 +76,11 @@ def handle_errors(fn):
 @click.option("--verbose", "-v", is_flag=True, help="Show debug messages (and COLMAP's log).")
 @click.pass_context
 def cli(ctx, verbose):
-    """cider: camera poses, depth maps and a fused point cloud from a folder of photos.
+    """cider: camera poses, depth maps, a fused point cloud and a mesh from a folder of photos.
 
     Run `cider reconstruct PHOTOS OUT` for everything, or the stages one by one:
-    `cider sfm`, `cider depth`, `cider fuse`. Every stage resumes where it stopped.
+    `cider sfm`, `cider depth`, `cider fuse`, `cider mesh`, `cider report`. Every stage
+    resumes where it stopped; `cider check OUT` verifies what they wrote.
     """
     ctx.ensure_object(dict)
     ctx.obj["verbose"] = verbose

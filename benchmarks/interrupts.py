@@ -159,7 +159,7 @@ def main():
         for i in range(args.tries):
             stage = stages[i % len(stages)]
             sig = rng.choice(list(SIGNALS))
-            delay = rng.uniform(0.0, state["times"][stage])
+            delay = rng.uniform(0.0, 0.9 * state["times"][stage])  # within the run, not after it
             r = one_try(base, state, stage, sig, delay, base / "work")
             results.append(r)
             print(f"{i + 1:4d} {stage:5s} {sig:4s} at {delay:6.2f} s: exit {r['exit']}, "

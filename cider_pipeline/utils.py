@@ -134,24 +134,33 @@ def match_by_name(names, targets, keys, on_ambiguous=None) -> dict[str, str]:
 
 
 def import_pycolmap():
-    """``pycolmap``, imported without letting it take over SIGTERM.
+    """``pycolmap``, imported without letting it take over SIGTERM, and whole.
 
     pycolmap's glog installs a failure-signal handler at import, which on SIGTERM prints a C
     stack trace and kills the process at once: no temporary files removed, no lock released,
     none of the CLI's "interrupted; finished work is kept" (the CLI's own handler, installed
     earlier, is silently replaced).  The Python-level handlers of SIGTERM and SIGINT are set
     again after the first import (from the main thread; elsewhere signals cannot be set).
+
+    While it imports, SIGINT and SIGTERM are held back (blocked, then delivered once the
+    handlers are back): an interrupt inside the import of its C++ backend made pycolmap report
+    "Cannot import the C++ backend" (a traceback, exit 1) instead of an interrupt.
     """
     if "pycolmap" in sys.modules:
         return sys.modules["pycolmap"]
-    saved = {}
-    if threading.current_thread() is threading.main_thread():
-        saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    import pycolmap  # here, not at the top: the handlers are saved before and set again after
-
-    for sig, handler in saved.items():
-        if handler is not None:
-            signal.signal(sig, handler)
+    main_thread = threading.current_thread() is threading.main_thread()
+    signals = (signal.SIGTERM, signal.SIGINT)
+    saved = {s: signal.getsignal(s) for s in signals} if main_thread else {}
+    blocked = main_thread and hasattr(signal, "pthread_sigmask")
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, signals) if blocked else None
+    try:
+        import pycolmap  # here, not at the top: the handlers are saved before and set again after
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+        if blocked:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held-back interrupt arrives now
     return pycolmap
 
 

@@ -39,10 +39,19 @@ def _exit(code: int, message: str | None = None) -> None:
 
 def main(args=None) -> None:
     install_sigterm_handler()
+    # Held back while the libraries load: the threads they start (OpenBLAS's, for one) inherit
+    # the blocked signals, so an interrupt always reaches the main thread, never a library thread
+    # (where, during pycolmap's import, glog's handler would kill the process).
+    blocked = hasattr(signal, "pthread_sigmask")
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT, signal.SIGTERM)) if blocked else None
     try:
-        import click
+        try:
+            import click
 
-        from cli.main import cli
+            from cli.main import cli
+        finally:
+            if blocked:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # an interrupt held back arrives now
 
         try:
             code = cli.main(args=args, prog_name="cider", obj={}, standalone_mode=False)

@@ -225,9 +225,13 @@ def write_colmap_configs(root: Path, views: list[ws.View], num_sources: int) -> 
     atomic_write_text(root / ws.STEREO / "patch-match.cfg", "\n".join(lines) + "\n")
 
 
-def _without_color(recorded: dict | None) -> dict:
-    """A view's recorded files less its colour map, which a rerun makes again on its own."""
-    return {k: f for k, f in (recorded or {}).items() if not k.endswith("_color.png")}
+def _split_color(recorded: dict | None) -> tuple[dict, dict]:
+    """A view's recorded files as (the maps, its colour map): a rerun makes the colour map again
+    on its own, from the photo."""
+    maps, color = {}, {}
+    for k, f in (recorded or {}).items():
+        (color if k.endswith("_color.png") else maps)[k] = f
+    return maps, color
 
 
 def view_key(settings: dict, views_by_index: dict, ref: int, sources: list[int], root: Path) -> str:
@@ -309,11 +313,11 @@ def load_estimator(root: Path, method: str, checkpoint, use_adapted: bool, dev: 
     return Estimator(method, model, meta["fingerprint"], source, bool(meta["random"]), FEATURE_OFFSET)
 
 
-def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tuple[list, list[int], list[int]]:
-    """(to compute: (view, sources, key), up to date: indices, without sources: indices)."""
+def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset, done: dict,
+               written: dict) -> tuple[list, list[int], list[int]]:
+    """(to compute: (view, sources, key), up to date: indices, without sources: indices), from the
+    record's finished views ``done`` and the files it recorded for them, ``written``."""
     by_index = {v.index: v for v in views}
-    done = stage.items("views")
-    written = stage.record.get("outputs") or {}
     todo, skipped, no_sources = [], [], []
     for v in views:
         if views_subset is not None and v.index not in views_subset:
@@ -324,8 +328,8 @@ def plan_views(stage: Stage, views: list[ws.View], c: dict, views_subset) -> tup
             continue
         key = view_key(stage.settings, by_index, v.index, srcs, stage.root)
         p = ws.depth_paths(stage.root, v.index)
-        intact = not stage.damaged(_without_color(written.get(str(v.index))))
-        if stage.item_up_to_date(done, v.index, key) and intact and all(p[k].exists() for k in ("depth", "conf", "cam")):
+        if stage.item_up_to_date(done, v.index, key) and all(p[k].exists() for k in ("depth", "conf", "cam")) \
+                and not stage.damaged(_split_color(written.get(str(v.index)))[0]):
             skipped.append(v.index)
         else:
             todo.append((v, srcs, key))
@@ -388,12 +392,12 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         t0 = time.time()
         est = load_estimator(root, method, checkpoint, use_adapted, dev)
         stage = Stage(root, "depth", {"method": method, "weights": est.weights, **c}, overwrite=overwrite)
-        todo, skipped, no_sources = plan_views(stage, views, c, views_subset)
+        done = stage.items("views")
+        written = {k: v for k, v in (stage.record.get("outputs") or {}).items() if k in done}
+        todo, skipped, no_sources = plan_views(stage, views, c, views_subset, done, written)
         if not todo and not skipped:
             raise CiderError(f"{root}: no view has source views to compute depth from")
 
-        done = stage.items("views")
-        written = {k: v for k, v in (stage.record.get("outputs") or {}).items() if k in done}
         cache: dict = {}
         tiled = []
         for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
@@ -414,8 +418,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
                     del cache[i]
         for i in skipped:  # a colour map missing or damaged (it only resamples the photo): made again alone
             color = ws.depth_paths(root, i)["color"]
-            recorded = {k: f for k, f in (written.get(str(i)) or {}).items() if k.endswith("_color.png")}
-            if not color.exists() or stage.damaged(recorded):
+            if not color.exists() or stage.damaged(_split_color(written.get(str(i)))[1]):
                 write_color_map(root, by_index[i], read_depth_camera(root, by_index[i]))
                 if str(i) in written:
                     written[str(i)].update(stage.fingerprints([color]))

@@ -30,7 +30,7 @@ from typing import Callable, Iterable, Mapping
 from . import __version__
 from . import workspace as ws
 from .lock import workspace_lock
-from .utils import CiderError, content_fingerprint, settings_hash
+from .utils import CiderError, content_fingerprint
 
 logger = logging.getLogger("cider")
 
@@ -101,11 +101,6 @@ class Stage:
 
     def __post_init__(self):
         self.root = Path(self.root)
-
-    @property
-    def key(self) -> str:
-        """A fingerprint of the settings and the inputs."""
-        return settings_hash({"settings": self.settings, "inputs": self.inputs})
 
     @property
     def record(self) -> dict:

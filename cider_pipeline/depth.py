@@ -365,6 +365,18 @@ def estimate_view(est: Estimator, inp: NetworkInput, num_depths: int, dev: torch
     return depth[: cam.height, : cam.width], confmap[: cam.height, : cam.width], cam, tile is not None
 
 
+def compute_view(root: Path, est: Estimator, views: list[ws.View], view: ws.View, sources: list[int], c: dict,
+                 dev: torch.device, budget: int | None, cache: dict | None = None) -> tuple[list[Path], bool]:
+    """One view, start to end: its inputs read, its depth estimated, its files written
+    (:func:`write_view_outputs`); returns the files and whether the network ran in tiles.
+    ``c``: the stage's settings (:func:`resolve_settings`); ``cache``: decoded photos by view
+    index, shared between consecutive calls."""
+    inp = prepare_input(views, view.index, sources, c["max_size"], cache)
+    depth, confmap, cam, was_tiled = estimate_view(est, inp, c["num_depths"], dev, budget, view.index, c["max_size"])
+    image = cache.get(view.index) if cache is not None else None
+    return write_view_outputs(root, view, depth, confmap, cam, view.camera.depth_range, image), was_tiled
+
+
 @_deterministic
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
@@ -401,15 +413,12 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         cache: dict = {}
         tiled = []
         for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
-            inp = prepare_input(views, v.index, srcs, c["max_size"], cache)
-            depth, confmap, cam, was_tiled = estimate_view(est, inp, c["num_depths"], dev, budget, v.index,
-                                                           c["max_size"])
-            if was_tiled:
-                tiled.append(v.index)
             if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
                 written.pop(str(v.index), None)
                 stage.write_record(settings=stage.settings, views=done, outputs=written)
-            files = write_view_outputs(root, v, depth, confmap, cam, v.camera.depth_range, cache.get(v.index))
+            files, was_tiled = compute_view(root, est, views, v, srcs, c, dev, budget, cache)
+            if was_tiled:
+                tiled.append(v.index)
             done[str(v.index)] = key
             written[str(v.index)] = stage.fingerprints(files)
             stage.write_record(settings=stage.settings, views=done, outputs=written)

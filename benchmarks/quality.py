@@ -9,6 +9,7 @@ Prints one table (set x method x metrics) and writes everything as JSON.
     python benchmarks/quality.py --out bench/quality            # every set, both methods
     python benchmarks/quality.py --sets templeSparseRing --methods planesweep --max-size 640
     python benchmarks/quality.py --methods cider-adapt --num-depths 96   # `cider adapt` first
+    python benchmarks/quality.py --methods cider --resolution full --tag full --skip-sfm
 
 Methods: ``planesweep``, ``cider`` (the given or packaged weights), ``cider-adapt`` (`cider adapt`
 on the workspace first, all loss terms), ``cider-adapt-photo`` (adapt without the keypoint term:
@@ -35,7 +36,8 @@ DATA = REPO.parent / "shared" / "data"
 SETS = {
     "templeSparseRing": {"images": "templeSparseRing", "gt": "templeSparseRing/templeSR_par.txt"},
     "dinoSparseRing": {"images": "dinoSparseRing", "gt": "dinoSparseRing/dinoSR_par.txt"},
-    "dtu_scan37": {"images": "dtu_scan37/images", "gt": "dtu_scan37/cameras.npz", "masks": "dtu_scan37/mask"},
+    "dtu_scan37": {"images": "dtu_scan37/images", "gt": "dtu_scan37/cameras.npz", "masks": "dtu_scan37/mask",
+                   "recall_at": (0.5, 1.0)},  # mm: the share of reference points with a cloud point that near
     "fountain-P11": {"images": "fountain-P11/images", "gt": "fountain-P11/gt_dense_cameras"},
 }
 
@@ -70,13 +72,20 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
         ck = None if adapted is not None and not adapted["kept_original"] else args.checkpoint
         d = depth.main(ws, "default", method="cider" if m.startswith("cider") else m, checkpoint=ck, max_size=args.max_size,
                        num_depths=args.num_depths, num_views=args.num_views,
-                       min_source_score=args.min_source_score, progress=False)
+                       min_source_score=args.min_source_score, resolution=args.resolution, progress=False)
         t_depth = time.time() - t
+        t = time.time()
         f = fuse.main(ws, min_source_score=args.min_source_score, progress=False)
+        t_fuse = time.time() - t
         ref = out / "reference.npz"  # one sparse reference per set, shared by the methods
         de = evaluate.main_depth(ws, gt, image_dir=images, progress=False, reference_cache=ref)
         cl = evaluate.main_cloud(ws / "fused.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
                                  progress=False, reference_cache=ref)
+        recall_at = {}
+        for thr in spec.get("recall_at", ()):
+            r_thr = evaluate.main_cloud(ws / "fused.ply", gt, workspace=ws, image_dir=images, threshold=thr,
+                                        progress=False, reference_cache=ref)
+            recall_at[str(thr)] = r_thr["recall"]
         cloud_keys = ("precision", "recall", "fscore", "mean_accuracy", "mean_completeness", "hull_precision",
                       "hull_precision_tol", "hull_tolerance_px", "threshold", "points")
         masked = None
@@ -86,7 +95,8 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
             cm = evaluate.main_cloud(ws / "fused_masked.ply", gt, workspace=ws, image_dir=images, mask_dir=masks,
                                      progress=False, reference_cache=ref)
             masked = {"fused_points": fm.get("num_points"), **{k: cm.get(k) for k in cloud_keys}}
-        res["methods"][key] = {"depth_seconds": t_depth, "depth_views_computed": d.get("computed"), "views": d["views"], "random_weights": d["random_weights"],
+        res["methods"][key] = {"depth_seconds": t_depth, "fuse_seconds": t_fuse, "recall_at": recall_at,
+                               "resolution": d.get("resolution"), "depth_views_computed": d.get("computed"), "views": d["views"], "random_weights": d["random_weights"],
                              "fused_points": f.get("num_points"), "depth": de["overall"],
                                "cloud": {k: cl.get(k) for k in cloud_keys}, "checkpoint": args.checkpoint}
         if masked is not None:
@@ -136,6 +146,7 @@ def main(argv=None):
     ap.add_argument("--max-size", type=int, default=None)
     ap.add_argument("--num-depths", type=int, default=None)
     ap.add_argument("--num-views", type=int, default=None)
+    ap.add_argument("--resolution", default=None, help="`cider depth --resolution` (quarter, half, full).")
     ap.add_argument("--min-source-score", type=float, default=None,
                     help="`cider depth` and `cider fuse --min-source-score` (default: theirs, 0.05).")
     ap.add_argument("--adapt-preset", default="default", help="`cider adapt` preset for cider-adapt*.")

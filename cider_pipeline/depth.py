@@ -4,8 +4,9 @@ For each reference view the network (or the plane-sweep baseline) sees the view 
 ``num_views - 1`` sources from ``pair.txt`` (those scoring at least ``min_source_score`` times
 the best one, :func:`cider_pipeline.views.select_sources`), resized so that the longer side is at most
 ``max_size`` and padded (right and bottom, which leaves K unchanged) to a multiple of 32.
-The depth map comes out at 1/4 of that resolution; it is cropped to the image (padding
-removed) and written with the camera of its own resolution (see
+The network's depth map comes out at 1/4 of that resolution; ``resolution`` ``half`` or
+``full`` refines it photometrically to that fraction (:mod:`cider_pipeline.refine`).  It is
+cropped to the image (padding removed) and written with the camera of its own resolution (see
 :mod:`cider_pipeline.workspace` for the files).  A view is done when its files exist and the
 record says they were made with the same settings and inputs; reruns skip it.
 """
@@ -25,7 +26,7 @@ import torch
 
 from tqdm import tqdm
 
-from . import planesweep
+from . import planesweep, refine
 from . import workspace as ws
 from .device import available_memory, parse_memory, pick_device
 from .geometry import Camera, camera_from_mvsnet, fit_size, normals_from_depth, pad_size
@@ -50,9 +51,12 @@ logger = logging.getLogger("cider")
 # preset's D: the paper's 192 by default (the packaged weights score better at 192 than at 96,
 # in twice the time: docs/BENCHMARKS.md, "Depth quality on the shared sets").
 confs = {
-    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE},
-    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE},
-    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": MIN_RELATIVE_SCORE},
+    "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE,
+             "resolution": "quarter"},
+    "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE,
+                "resolution": "quarter"},
+    "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": MIN_RELATIVE_SCORE,
+             "resolution": "full"},
 }
 
 METHODS = ("cider", "planesweep")
@@ -280,6 +284,8 @@ def resolve_settings(conf: str, method: str, overrides: dict) -> dict:
         raise CiderError("--num-depths must be at least 2")
     if c["max_size"] < 32:
         raise CiderError("--max-size must be at least 32")
+    if c["resolution"] not in refine.SCALES:
+        raise CiderError(f"unknown resolution {c['resolution']!r} (choose from {', '.join(refine.SCALES)})")
     return c
 
 
@@ -373,6 +379,7 @@ def compute_view(root: Path, est: Estimator, views: list[ws.View], view: ws.View
     index, shared between consecutive calls."""
     inp = prepare_input(views, view.index, sources, c["max_size"], cache)
     depth, confmap, cam, was_tiled = estimate_view(est, inp, c["num_depths"], dev, budget, view.index, c["max_size"])
+    depth, confmap, cam = refine.refine(inp, depth, confmap, cam, c["num_depths"], c["resolution"])
     image = cache.get(view.index) if cache is not None else None
     return write_view_outputs(root, view, depth, confmap, cam, view.camera.depth_range, image), was_tiled
 
@@ -380,7 +387,8 @@ def compute_view(root: Path, est: Estimator, views: list[ws.View], view: ws.View
 @_deterministic
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
-         min_source_score: float | None = None, device: str = "auto", overwrite: bool = False, progress: bool = True,
+         min_source_score: float | None = None, resolution: str | None = None, device: str = "auto",
+         overwrite: bool = False, progress: bool = True,
          views_subset: list[int] | None = None, use_adapted: bool = True, max_memory=None) -> dict:
     """Compute depth maps for every view of ``workspace_dir``; returns a summary dict.
 
@@ -394,7 +402,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     float rounding).  It does not enter the view's settings fingerprint.
     """
     c = resolve_settings(conf, method, {"max_size": max_size, "num_depths": num_depths, "num_views": num_views,
-                                        "min_source_score": min_source_score})
+                                        "min_source_score": min_source_score, "resolution": resolution})
     root = Path(workspace_dir)
     with running(root, create=False):
         views = ws.load_views(root, c["num_depths"])

@@ -137,6 +137,10 @@ def depth_options(f):
         click.option("--num-depths", type=int, default=None, help="Depth hypotheses D (default: the preset's, 192; fast 96, high 256)."),
         click.option("--num-views", type=int, default=None,
                      help="Views per depth map N, the reference included (default 5)."),
+        click.option("--resolution", type=click.Choice(["quarter", "half", "full"]), default=None,
+                     help="Depth maps at this fraction of the network input: 'quarter' is the network's own "
+                          "(the paper's); 'half' and 'full' refine it photometrically (default: the "
+                          "preset's, quarter; high: full)."),
         click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),
@@ -195,7 +199,8 @@ def _run_depth(out, o, overwrite):
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
-                      min_source_score=o["min_source_score"], device=o["device"], overwrite=overwrite,
+                      min_source_score=o["min_source_score"], resolution=o["resolution"], device=o["device"],
+                      overwrite=overwrite,
                       use_adapted=not o.get("no_adapted"), max_memory=o.get("max_memory"))
 
 
@@ -252,7 +257,8 @@ def _report_depth(s):
     if s.get("weights") == "adapted":
         click.echo("depth: using the weights adapted to this workspace (OUT/adapt/cider.pt)")
     click.echo(f"depth: {s['computed']} views computed, {s['skipped']} up to date "
-               f"({s['method']}, {s['device']}, D={s['num_depths']}, N={s['num_views']}, max size {s['max_size']})")
+               f"({s['method']}, {s['device']}, D={s['num_depths']}, N={s['num_views']}, max size {s['max_size']}, "
+               f"{s['resolution']} resolution)")
     if s.get("random_weights"):
         click.echo("depth: WARNING: RANDOM network weights were used; the depth maps are meaningless", err=True)
 

@@ -242,3 +242,41 @@ def test_a_damaged_finished_map_is_found_and_recomputed_to_the_same_bytes(tiny_w
     assert damage == "deleted" or f"depth/{target.name}" in out
     assert target.read_bytes() == original
     assert run("check", root) == (0, run("check", root)[1]) and "is intact" in run("check", root)[1]
+
+
+@pytest.mark.parametrize("resolution, scale", [("half", 0.5), ("full", 1.0)])
+def test_refined_resolution_writes_every_map_at_that_size(tiny_workspace, resolution, scale):
+    """`--resolution half|full`: depth, confidence, colour and COLMAP maps all on the finer grid,
+    with the camera of that grid (the network input's scaled); fusion reads them; going back to
+    `quarter` recomputes every view (the resolution is part of a view's settings)."""
+    from cider_pipeline import depth as depth_stage
+    from cider_pipeline import fuse
+    from cider_pipeline.depth import read_depth_camera
+    from cider_pipeline.io.colmap import read_colmap_array
+    from cider_pipeline.io.images import read_image
+    from cider_pipeline.io.pfm import read_pfm
+
+    root = tiny_workspace
+    s = depth_stage.main(root, num_depths=8, max_size=64, resolution=resolution, progress=False)
+    assert s["resolution"] == resolution and s["computed"] == 6
+    for v in ws.load_views(root):
+        p = ws.depth_paths(root, v.index)
+        h, w = int(48 * scale), int(64 * scale)
+        assert read_pfm(p["depth"]).shape[:2] == read_pfm(p["conf"]).shape[:2] == (h, w)
+        assert read_image(p["color"]).shape[:2] == (h, w)
+        assert read_colmap_array(root / ws.STEREO / "depth_maps" / f"{v.name}.geometric.bin").shape[:2] == (h, w)
+        cam = read_depth_camera(root, v)
+        np.testing.assert_allclose(cam.K[:2], v.camera.K[:2] * scale, rtol=1e-5)
+    assert fuse.main(root, min_views=1, min_confidence=0.0, progress=False)["num_points"] > 0
+    s = depth_stage.main(root, num_depths=8, max_size=64, resolution="quarter", progress=False)
+    assert s["computed"] == 6
+    assert read_pfm(ws.depth_paths(root, 0)["depth"]).shape[:2] == (12, 16)
+
+
+def test_unknown_resolution_is_refused_by_the_cli_and_the_library(tiny_workspace):
+    from conftest import run
+
+    code, out = run("depth", tiny_workspace, "--resolution", "eighth")
+    assert code == 2 and "eighth" in out and "Traceback" not in out
+    with pytest.raises(depth.CiderError, match="unknown resolution"):
+        depth.main(tiny_workspace, resolution="eighth", progress=False)

@@ -87,6 +87,7 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
                                         progress=False, reference_cache=ref)
             recall_at[str(thr)] = r_thr["recall"]
         cloud_keys = ("precision", "recall", "fscore", "mean_accuracy", "mean_completeness", "hull_precision",
+                      "silhouette_consistency", "silhouette_points",
                       "hull_precision_tol", "hull_tolerance_px", "threshold", "points")
         masked = None
         if masks is not None:  # the same depth maps fused with the object masks (`cider fuse --masks`)

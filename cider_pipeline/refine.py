@@ -30,12 +30,13 @@ PatchmatchNet's refinement the same job), for each pixel of the finer grid:
    one does.
 
 The work goes by bands of :data:`BAND_ROWS` rows with a halo of ``2 (window // 2)`` rows, so the
-memory is a few dozen floats per pixel of one band whatever the image size, and the result is
-the same as in one piece.  Figures: docs/BENCHMARKS.md, "Depth resolution".
+memory is a few dozen floats per pixel of a band or two whatever the image size, and the result
+is the same as in one piece; the bands run in as many threads as torch has, each op on one.  Figures: docs/BENCHMARKS.md, "Depth resolution".
 """
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -91,13 +92,24 @@ def refine(inp, depth: np.ndarray, conf: np.ndarray, coarse_cam: Camera, num_dep
     out_d = torch.zeros((cam.height, cam.width))
     out_c = torch.zeros((cam.height, cam.width))
     halo = 2 * (window // 2)  # the sub-plane search scores patches of depths chosen from patches
-    with torch.inference_mode():
-        for r0 in range(0, cam.height, BAND_ROWS):
-            r1 = min(cam.height, r0 + BAND_ROWS)
-            e0, e1 = max(0, r0 - halo), min(cam.height, r1 + halo)
+
+    def band(r0: int) -> None:
+        r1 = min(cam.height, r0 + BAND_ROWS)
+        e0, e1 = max(0, r0 - halo), min(cam.height, r1 + halo)
+        with torch.inference_mode():
             d, c = _refine_band(views, d4, c4, coarse_cam, cam, e0, e1, step, window)
-            out_d[r0:r1] = d[r0 - e0: r1 - e0]
-            out_c[r0:r1] = c[r0 - e0: r1 - e0]
+        out_d[r0:r1] = d[r0 - e0: r1 - e0]
+        out_c[r0:r1] = c[r0 - e0: r1 - e0]
+
+    # Bands in threads, each op on one thread: hundreds of small ops per band, whose OpenMP
+    # barriers stall whenever another process holds a core (8x slower on a busy 2-core machine)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            list(pool.map(band, range(0, cam.height, BAND_ROWS)))
+    finally:
+        torch.set_num_threads(threads)
     return out_d.numpy(), out_c.numpy(), cam
 
 

@@ -665,6 +665,10 @@ def eval_cloud_cmd(ply, gt, workspace, image_dir, mask_dir, threshold, output):
         click.echo(f"  visual-hull precision {_fmt(r['hull_precision'], True)} "
                    f"(majority of views: {_fmt(r.get('hull_precision_majority'), True)}; "
                    f"within {r.get('hull_tolerance_px')} px of the masks: {_fmt(r.get('hull_precision_tol'), True)})")
+    if r.get("silhouette_consistency") is not None:
+        click.echo(f"  silhouette consistency {_fmt(r['silhouette_consistency'], True)} of the "
+                   f"{_fmt(r['silhouette_points'], True)} of points on the object of their nearest view "
+                   f"(inside the masks of >= 90 % of their views)")
 
 
 def main():

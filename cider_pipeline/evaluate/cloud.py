@@ -13,6 +13,10 @@ inside the mask in more than half of those views.  Points seen by no view count 
 (default :data:`HULL_TOLERANCE_PX`, in the masks' own pixels): object masks are accurate to a
 pixel or two, and on dtu_scan37 even the SfM points triangulated with the GT cameras on the
 object pass the strict test only at 96.0 % (99.1 % with 2 px; docs/BENCHMARKS.md).
+``silhouette_consistency`` leaves out what lies beyond the object (a DTU table is real geometry
+outside the masks): among the points inside the mask of their nearest view (of those they
+project into, the one whose centre is nearest; their share is ``silhouette_points``), the share
+inside the masks of at least :data:`SILHOUETTE_SHARE` of the views they project into.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ import cv2
 import numpy as np
 
 HULL_TOLERANCE_PX = 2  # mask pixels: the tolerant visual-hull test (hull_precision_tol)
+SILHOUETTE_SHARE = 0.9  # silhouette_consistency: inside the masks of at least this share of the views
 
 
 def _nn_distances(query: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -50,16 +55,20 @@ def hull_counts(points, masks_and_cams, tolerance_px: int = 0) -> tuple[np.ndarr
     of another size than its mask is rescaled to the mask.  ``tolerance_px``: dilate each mask
     by a disc of this radius (mask pixels) first.
     """
-    n_img, (n_mask,) = _hull_counts(points, masks_and_cams, (tolerance_px,))
+    n_img, (n_mask,), _ = _hull_counts(points, masks_and_cams, (tolerance_px,))
     return n_img, n_mask
 
 
-def _hull_counts(points, masks_and_cams, tolerances) -> tuple[np.ndarray, list[np.ndarray]]:
-    """:func:`hull_counts` for several tolerances at once (each point projected once per view)."""
+def _hull_counts(points, masks_and_cams, tolerances) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """:func:`hull_counts` for several tolerances at once (each point projected once per view),
+    and per point whether it is inside the (undilated) mask of its nearest view: of the views
+    whose image it projects into, the one whose centre is nearest."""
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     items = masks_and_cams.values() if isinstance(masks_and_cams, dict) else masks_and_cams
     n_img = np.zeros(len(P), np.int64)
     n_mask = [np.zeros(len(P), np.int64) for _ in tolerances]
+    nearest = np.full(len(P), np.inf)
+    near_in = np.zeros(len(P), bool)
     for cam, mask in items:
         mask = np.asarray(mask, bool)
         H, W = mask.shape
@@ -80,7 +89,11 @@ def _hull_counts(points, masks_and_cams, tolerances) -> tuple[np.ndarray, list[n
                 disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * tol + 1, 2 * tol + 1))
                 m = cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
             count[where] += m[ri, ci]
-    return n_img, n_mask
+        dist = np.linalg.norm(P[where] - cam.center, axis=1)
+        closer = dist < nearest[where]
+        nearest[where[closer]] = dist[closer]
+        near_in[where[closer]] = mask[ri[closer], ci[closer]]
+    return n_img, n_mask, near_in
 
 
 def eval_cloud(points, reference_points, threshold: float, masks_and_cams=None,
@@ -105,12 +118,16 @@ def eval_cloud(points, reference_points, threshold: float, masks_and_cams=None,
         "max_dist": max_dist,
     }
     if masks_and_cams is not None:
-        n_img, (n_mask, n_mask_t) = _hull_counts(P, masks_and_cams, (0, hull_tolerance_px))
+        n_img, (n_mask, n_mask_t), near_in = _hull_counts(P, masks_and_cams, (0, hull_tolerance_px))
         seen = n_img > 0
         out["hull_seen"] = float(np.mean(seen)) if len(P) else None
         out["hull_precision"] = float(np.mean(seen & (n_mask == n_img))) if len(P) else None
         out["hull_precision_majority"] = float(np.mean(seen & (2 * n_mask > n_img))) if len(P) else None
         out["hull_tolerance_px"] = int(hull_tolerance_px)
         out["hull_precision_tol"] = float(np.mean(seen & (n_mask_t == n_img))) if len(P) else None
+        on_object = seen & near_in
+        out["silhouette_points"] = float(np.mean(on_object)) if len(P) else None
+        out["silhouette_consistency"] = (float(np.mean(n_mask[on_object] >= SILHOUETTE_SHARE * n_img[on_object]))
+                                         if on_object.any() else None)
     return out
 

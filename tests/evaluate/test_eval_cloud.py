@@ -78,3 +78,32 @@ def test_visual_hull_precision():
     small = [(c, cv2.resize(m.astype(np.uint8), (50, 50), interpolation=cv2.INTER_NEAREST) > 0)
              for c, m in zip(cams, masks)]
     assert hull_counts(pts2, small)[1].tolist() == [3, 2]
+
+
+def test_silhouette_consistency_counts_only_points_on_the_object_of_their_nearest_view():
+    """Ten cameras above the plane z = 0 at x = 0.0 .. 0.45; masks keep x < 0.3 (world), except
+    the last camera's, which misses the whole object.  A point at x = 0.2 nearest to a camera
+    whose mask has it counts and is consistent when inside >= 90 % of its views' masks; a table
+    point (x = 0.5, outside its nearest view's mask) is not counted at all."""
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    cams, masks = [], []
+    for cx in np.arange(10) * 0.05:
+        R, t = look_at([cx, 0.3, 5.0], [cx, 0.3, 0.0], up=(0, 1, 0))
+        c = Camera(K, R, t, 100, 100)
+        cams.append(c)
+        masks.append(c.backproject(c.pixel_grid(), np.full((100, 100), 5.0))[..., 0] < 0.3)
+    pts = np.array([[0.2, 0.3, 0.0], [0.5, 0.3, 0.0]])
+    r = eval_cloud(pts, pts, threshold=0.01, masks_and_cams=list(zip(cams, masks)))
+    assert r["silhouette_points"] == pytest.approx(0.5)     # the table point is not on the object
+    assert r["silhouette_consistency"] == pytest.approx(1.0)  # inside 10 of 10 masks
+    masks[-1][:] = False                                     # one view of ten misses it: 9 / 10 = 90 %
+    r = eval_cloud(pts, pts, threshold=0.01, masks_and_cams=list(zip(cams, masks)))
+    assert r["silhouette_consistency"] == pytest.approx(1.0)
+    masks[-2][:] = False                                     # 8 / 10: below 90 %
+    r = eval_cloud(pts, pts, threshold=0.01, masks_and_cams=list(zip(cams, masks)))
+    assert r["silhouette_consistency"] == pytest.approx(0.0)
+    nearest_out = [m.copy() for m in masks]
+    for i in range(3, 6):                                    # the views nearest x = 0.2 miss it:
+        nearest_out[i][:] = False                            # the point is not counted
+    r = eval_cloud(pts, pts, threshold=0.01, masks_and_cams=list(zip(cams, nearest_out)))
+    assert r["silhouette_points"] == 0.0 and r["silhouette_consistency"] is None

@@ -49,12 +49,15 @@ logger = logging.getLogger("cider")
 # min_source_score: sources scoring below this fraction of the view's best are not used
 # (:func:`cider_pipeline.views.select_sources`).  The network and the plane sweep run at the
 # preset's D: the paper's 192 by default (the packaged weights score better at 192 than at 96,
-# in twice the time: docs/BENCHMARKS.md, "Depth quality on the shared sets").
+# in twice the time: docs/BENCHMARKS.md, "Depth quality on the shared sets").  resolution: the
+# network's 1/4 map refined to the full input resolution by default (more points, sharper
+# edges and better depth on every set measured, docs/BENCHMARKS.md, "Depth resolution");
+# "quarter" is the paper's own.
 confs = {
     "fast": {"max_size": 640, "num_depths": 96, "num_views": 3, "min_source_score": MIN_RELATIVE_SCORE,
              "resolution": "quarter"},
     "default": {"max_size": 1600, "num_depths": 192, "num_views": 5, "min_source_score": MIN_RELATIVE_SCORE,
-                "resolution": "quarter"},
+                "resolution": "full"},
     "high": {"max_size": 2048, "num_depths": 256, "num_views": 7, "min_source_score": MIN_RELATIVE_SCORE,
              "resolution": "full"},
 }

@@ -140,7 +140,7 @@ def depth_options(f):
         click.option("--resolution", type=click.Choice(["quarter", "half", "full"]), default=None,
                      help="Depth maps at this fraction of the network input: 'quarter' is the network's own "
                           "(the paper's); 'half' and 'full' refine it photometrically (default: the "
-                          "preset's, quarter; high: full)."),
+                          "preset's, full; fast: quarter)."),
         click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP),
         click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto",
                      show_default=True, help="Where the network runs."),

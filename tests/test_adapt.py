@@ -324,7 +324,7 @@ def test_reconstruct_adapt_runs_adapt_between_sfm_and_depth(tmp_path, monkeypatc
         "val_after": {"photometric": 0.1}, "val_views": 1, "kept_original": False, "output": "x"})
     monkeypatch.setattr(depth_stage, "main", lambda *a, **k: calls.append("depth") or {
         "computed": 3, "skipped": 0, "method": "cider", "device": "cpu", "num_depths": 8, "num_views": 3,
-        "max_size": 64, "weights": "adapted"})
+        "max_size": 64, "resolution": "full", "weights": "adapted"})
     monkeypatch.setattr(fuse, "main", lambda *a, **k: calls.append("fuse") or {"num_points": 1, "output": "p"})
     monkeypatch.setattr(report, "main", lambda *a, **k: calls.append("report") or {
         "output": "r", "bytes": 1, "views": 3, "warnings": 0})

@@ -93,7 +93,7 @@ def test_depth_runs_on_an_mvsnet_folder(tmp_path):
     assert [v.name for v in views] == [f"{i:08d}.jpg" for i in range(4)]
     assert views[0].camera.depth_range == pytest.approx((1.0, 3.0))  # 1.0 + 0.2 * (11 - 1)
     r = CliRunner().invoke(cli, ["depth", str(root), "--num-depths", "11", "--num-views", "3",
-                                 "--max-size", "96"])
+                                 "--max-size", "96", "--resolution", "quarter"])
     assert r.exit_code == 0, r.output
     for v in views:
         p = ws.depth_paths(root, v.index)
@@ -119,7 +119,7 @@ def test_memory_budget_tiles_and_matches_untiled(tmp_path):
         root = tmp_path / name
         write_mvsnet_folder(root, w=512, h=384)
         s = depth.main(root, num_depths=11, num_views=3, max_size=512, views_subset=[0, 1],
-                       progress=False, max_memory=budget)
+                       resolution="quarter", progress=False, max_memory=budget)
         assert s["tiled"] == ([] if name == "untiled" else [0, 1])
         out[name] = [(read_pfm(ws.depth_paths(root, i)["depth"]), read_pfm(ws.depth_paths(root, i)["conf"]))
                      for i in (0, 1)]

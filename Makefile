@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml setup.py cider_pipeline/fuse/_fusekernel.c ci
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,cluster]'
 	@touch $@
 
 install: $(VENV)/.installed

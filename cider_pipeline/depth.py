@@ -381,7 +381,7 @@ def compute_view(root: Path, est: Estimator, views: list[ws.View], view: ws.View
 def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpoint=None,
          max_size: int | None = None, num_depths: int | None = None, num_views: int | None = None,
          min_source_score: float | None = None, device: str = "auto", overwrite: bool = False, progress: bool = True,
-         views_subset: list[int] | None = None, use_adapted: bool = True, max_memory=None) -> dict:
+         views_subset: list[int] | None = None, use_adapted: bool = True, max_memory=None, cluster=None) -> dict:
     """Compute depth maps for every view of ``workspace_dir``; returns a summary dict.
 
     Without ``checkpoint``, the network uses the workspace's adapted weights
@@ -392,6 +392,9 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
     when each view starts, on the CPU) bounds the network's working memory: a view that would
     need more runs in overlapping spatial tiles (:mod:`.model.engine.tiling`; the same result up to
     float rounding).  It does not enter the view's settings fingerprint.
+
+    ``cluster`` (a :class:`cider_pipeline.depth_cluster.RayCluster`): the views to compute run
+    on its workers instead of in this process; the record is kept here all the same.
     """
     c = resolve_settings(conf, method, {"max_size": max_size, "num_depths": num_depths, "num_views": num_views,
                                         "min_source_score": min_source_score})
@@ -410,21 +413,33 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         if not todo and not skipped:
             raise CiderError(f"{root}: no view has source views to compute depth from")
 
-        cache: dict = {}
         tiled = []
-        for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
+
+        def begin(v):
             if done.pop(str(v.index), None) is not None:  # its files are replaced one by one: not done meanwhile
                 written.pop(str(v.index), None)
                 stage.write_record(settings=stage.settings, views=done, outputs=written)
-            files, was_tiled = compute_view(root, est, views, v, srcs, c, dev, budget, cache)
+
+        def finish(v, key, files, was_tiled):
             if was_tiled:
                 tiled.append(v.index)
             done[str(v.index)] = key
             written[str(v.index)] = stage.fingerprints(files)
             stage.write_record(settings=stage.settings, views=done, outputs=written)
-            for i in list(cache):  # keep the cache small: images of nearby views are reused
-                if i not in [v.index] + srcs:
-                    del cache[i]
+
+        cluster_stats = None
+        if cluster is not None:  # the views on a cluster's workers (cider_pipeline.depth_cluster)
+            cluster_stats = cluster.compute_views(
+                todo, begin, finish, root=root, c=c, method=method, checkpoint=checkpoint, use_adapted=use_adapted,
+                device=device, budget=budget, weights=est.weights, progress=progress)
+        else:
+            cache: dict = {}
+            for v, srcs, key in tqdm(todo, desc=f"depth ({method})", unit="view", disable=not progress):
+                begin(v)
+                finish(v, key, *compute_view(root, est, views, v, srcs, c, dev, budget, cache))
+                for i in list(cache):  # keep the cache small: images of nearby views are reused
+                    if i not in [v.index] + srcs:
+                        del cache[i]
         for i in skipped:  # a colour map missing or damaged (it only resamples the photo): made again alone
             color = ws.depth_paths(root, i)["color"]
             if not color.exists() or stage.damaged(_split_color(written.get(str(i)))[1]):
@@ -437,7 +452,7 @@ def main(workspace_dir, conf: str = "default", *, method: str = "cider", checkpo
         "views": len(views), "computed": len(todo), "skipped": len(skipped),
         "no_sources": no_sources, "random_weights": est.random,
         "method": method, "device": str(dev), "seconds": time.time() - t0, "weights": est.weights_source,
-        "tiled": tiled, **c,
+        "tiled": tiled, **c, **({"cluster": cluster_stats} if cluster_stats is not None else {}),
     }
 
 

@@ -145,6 +145,15 @@ def depth_options(f):
         click.option("--max-memory", default=None,
                      help="Memory budget of the network, e.g. 8G (default: what the machine has free); "
                           "larger views run in overlapping tiles with the same result."),
+        click.option("--cluster", metavar="ray[=ADDRESS]", default=None,
+                     help="Compute the views on a Ray cluster: 'ray' starts one on this machine, "
+                          "'ray=HOST:PORT' joins a running one (the workspace on storage every node sees, "
+                          "at the same path; needs cider-mvs[cluster]). See docs/CLUSTER.md."),
+        click.option("--workers", type=int, default=None,
+                     help="With --cluster: number of workers (default: one per GPU, else CPUs / threads)."),
+        click.option("--threads-per-worker", type=int, default=None,
+                     help="With --cluster: torch threads of each worker (default 1); the maps are the bytes "
+                          "of a local run with as many threads."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -191,12 +200,13 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
 
 
 def _run_depth(out, o, overwrite):
-    from cider_pipeline import depth
+    from cider_pipeline import depth, depth_cluster
 
+    cluster = depth_cluster.parse_cluster(o.get("cluster"), o.get("workers"), o.get("threads_per_worker"))
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
                       min_source_score=o["min_source_score"], device=o["device"], overwrite=overwrite,
-                      use_adapted=not o.get("no_adapted"), max_memory=o.get("max_memory"))
+                      use_adapted=not o.get("no_adapted"), max_memory=o.get("max_memory"), cluster=cluster)
 
 
 def _run_fuse(out, o, overwrite, output=None):
@@ -253,6 +263,10 @@ def _report_depth(s):
         click.echo("depth: using the weights adapted to this workspace (OUT/adapt/cider.pt)")
     click.echo(f"depth: {s['computed']} views computed, {s['skipped']} up to date "
                f"({s['method']}, {s['device']}, D={s['num_depths']}, N={s['num_views']}, max size {s['max_size']})")
+    if s.get("cluster"):
+        k = s["cluster"]
+        click.echo(f"depth: on the cluster, {k['workers']} workers; {k['worker_deaths']} workers died, "
+                   f"{k['recomputed']} views computed again")
     if s.get("random_weights"):
         click.echo("depth: WARNING: RANDOM network weights were used; the depth maps are meaningless", err=True)
 

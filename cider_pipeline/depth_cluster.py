@@ -150,12 +150,13 @@ def start_local(ray, num_cpus: int | None = None) -> None:
 def connect(ray, address: str | None, workers: int | None, threads: int) -> bool:
     """Join the cluster at ``address`` (or start a local one, or keep this process's session);
     returns whether a session was started here (and is to be stopped after the run)."""
+    if address is not None:
+        check_reachable(address)
     if ray.is_initialized():
         return False
     if address is None:
         start_local(ray, None if workers is None else workers * threads)
         return True
-    check_reachable(address)
     try:
         ray.init(address=address, logging_level=logging.WARNING)
     except (ConnectionError, RuntimeError, ValueError) as e:

@@ -78,10 +78,14 @@ class RayCluster:
         ``begin(view)`` is called as a view is handed to a worker, ``finish(view, key, files,
         tiled)`` as its files are written (both in this process, one at a time).  ``weights``:
         the fingerprint of the weights this process loaded; every worker must load the same.
-        Returns ``{"workers", "worker_deaths", "recomputed", "compute_seconds", "wall_seconds"}``.
+        Returns ``{"workers", "worker_deaths", "recomputed", "compute_seconds"}`` (the workers'
+        seconds in ``compute_view``, summed), ``"wall_seconds"`` (from the first view handed out
+        to the last back) and ``"start_seconds"`` (Ray and the workers started).
         """
         if not todo:
-            return {"workers": 0, "worker_deaths": 0, "recomputed": 0, "compute_seconds": 0.0, "wall_seconds": 0.0}
+            return {"workers": 0, "worker_deaths": 0, "recomputed": 0, "compute_seconds": 0.0, "wall_seconds": 0.0,
+                    "start_seconds": 0.0}
+        t0 = time.perf_counter()
         ray = import_ray(local=self.address is None)
         started = connect(ray, self.address, self.workers, self.threads_per_worker)
         try:
@@ -89,7 +93,9 @@ class RayCluster:
                                               checkpoint=None if checkpoint is None else str(Path(checkpoint).resolve()),
                                               use_adapted=use_adapted, device=device, budget=budget),
                               device, weights)
-            return _run_queue(ray, pool, todo, begin, finish, progress, desc=f"depth ({method}, cluster)")
+            start_seconds = time.perf_counter() - t0
+            stats = _run_queue(ray, pool, todo, begin, finish, progress, desc=f"depth ({method}, cluster)")
+            return {**stats, "start_seconds": start_seconds}
         finally:
             if started:
                 ray.shutdown()
@@ -282,14 +288,18 @@ def _run_queue(ray, pool: WorkerPool, todo: list, begin: Callable, finish: Calla
     attempts: dict[int, int] = {}
     running: dict = {}  # the call's ObjectRef -> (worker, (view, sources, key))
     stats = {"workers": pool.size, "worker_deaths": 0, "recomputed": 0, "compute_seconds": 0.0}
+
+    def dispatch():
+        while queue and pool.idle:
+            worker, item = pool.idle.popleft(), queue.popleft()
+            begin(item[0])
+            running[worker.compute.remote(item[0].index, item[1])] = (worker, item)
+
     t0 = time.perf_counter()
     try:
         with tqdm(total=len(todo), desc=desc, unit="view", disable=not progress) as bar:
             while queue or running:
-                while queue and pool.idle:
-                    worker, item = pool.idle.popleft(), queue.popleft()
-                    begin(item[0])
-                    running[worker.compute.remote(item[0].index, item[1])] = (worker, item)
+                dispatch()
                 ready, _ = ray.wait(list(running), num_returns=1)
                 worker, item = running.pop(ready[0])
                 view = item[0]
@@ -314,6 +324,7 @@ def _run_queue(ray, pool: WorkerPool, todo: list, begin: Callable, finish: Calla
                     raise cause if isinstance(cause, BaseException) else e
                 pool.idle.append(worker)
                 stats["compute_seconds"] += seconds
+                dispatch()  # the worker's next view first: it computes while its last is recorded here
                 finish(view, item[2], [Path(f) for f in files], tiled)
                 bar.update()
     finally:

@@ -321,7 +321,7 @@ def test_memory_error_outside_the_network_is_one_line_too(tiny_workspace, monkey
     def oom(*a, **k):
         raise MemoryError
 
-    monkeypatch.setattr(fuse, "fuse_views", oom)
+    monkeypatch.setattr(fuse, "fuse_streamed", oom)
     code, out = run("fuse", tiny_workspace)
     assert code == 1
     assert one_line_error(out) == "error: out of memory: lower --max-size (or --num-depths), or cap it with --max-memory"

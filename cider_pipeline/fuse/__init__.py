@@ -7,10 +7,10 @@ The stage (:func:`main`, ``cider fuse``), step by step:
    (``depth/``), their object masks if a mask folder is given, and the fingerprints of all
    these: when the record ``records/fuse.json`` says the PLY was made from exactly those
    settings and inputs, it is kept;
-3. every view's depth, confidence, camera and mask is read (in threads), its colours decoded
-   while the views are fused;
-4. :func:`~cider_pipeline.fuse.consistency.fuse_views` fuses them: each view is checked against
-   the sources ``cider depth`` gave it;
+3. :func:`~cider_pipeline.fuse.consistency.fuse_streamed` fuses the views in order, each
+   checked against the sources ``cider depth`` gave it; a view's depth, confidence, camera,
+   mask and colours are read (in threads) when a reference needs them, and dropped when memory
+   (:data:`RESIDENT_PIXELS`) is needed for others, so memory does not grow with the views;
 5. the PLY and the record are written.
 
 Where things are:
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from tqdm import tqdm
@@ -36,13 +35,13 @@ from tqdm import tqdm
 from .. import workspace as ws
 from ..geometry import camera_from_mvsnet
 from ..io import mvsnet
-from ..io.pfm import read_pfm
+from ..io.pfm import read_pfm, read_pfm_shape
 from ..io.ply import write_ply
 from ..raster import colors_of_view, find_masks, read_mask
 from ..stage import Stage, require_intact, resolve_preset, running
 from ..utils import CiderError, file_fingerprint
 from ..views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
-from .consistency import THREADS, FusionResult, fuse_views
+from .consistency import FusionResult, ViewMaps, fuse_streamed, fuse_views
 
 __all__ = ["FusionResult", "confs", "fuse_views", "main"]
 
@@ -72,6 +71,11 @@ confs = {
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
     "high": {**_PAPER, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
 }
+
+#: depth pixels of views fusion holds in memory at once (at least a reference and its sources):
+#: its memory is this many pixels' tables (about 60 bytes each) plus the cloud, whatever the
+#: number of views (docs/BENCHMARKS.md, "Fusion memory")
+RESIDENT_PIXELS = 1 << 22
 
 #: settings that records written before they existed lack, with the value that behaves as
 #: those records did: left out of the record while they have it, so such a record stays valid
@@ -213,10 +217,13 @@ def _fingerprints(root: Path, views: list[ws.View], mask_files: dict[str, Path])
 
 def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict,
           progress: bool) -> FusionResult:
-    """Read the views and fuse them (:func:`~cider_pipeline.fuse.consistency.fuse_views`)."""
+    """Fuse the views (:func:`~cider_pipeline.fuse.consistency.fuse_streamed`), each read when a
+    reference needs it, at most :data:`RESIDENT_PIXELS` depth pixels of views in memory at once."""
     position = {v.index: i for i, v in enumerate(views)}
+    shapes = [_depth_shape(root, v) for v in views]
 
-    def load(v):
+    def load(i):
+        v = views[i]
         p = ws.depth_paths(root, v.index)
         try:
             depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
@@ -227,34 +234,29 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
         E, K, rng = mvsnet.read_cam(p["cam"])
         cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
         mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
-        return depth, conf_map, cam, mask
+        return ViewMaps(depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam, p["color"]), mask)
 
     # the sources of pair.txt that `cider depth` would use (the same relative-score rule, up to
     # num_sources of them), among the views with depth maps
     sources = [[position[s] for s in select_sources(v.sources, len(v.sources), settings["min_source_score"])
                 if s in position][:settings["num_sources"]] for v in views]
-    # per view and independent: in threads (decoding and numpy release the GIL).  The colours
-    # are needed only when the fused points are summed, at the end: their decoding (the
-    # longest part of loading) goes on in the pool while the views are fused
-    with ThreadPoolExecutor(max_workers=THREADS) as pool:
-        loaded = list(tqdm(pool.map(load, views), total=len(views), desc="fuse: load", unit="view",
-                           disable=not progress))
-        depths, confs_, cameras, view_masks = (list(x) for x in zip(*loaded))
-        colors = [pool.submit(colors_of_view, v.image_path, v.camera, cam, ws.depth_paths(root, v.index)["color"])
-                  for v, cam in zip(views, cameras)]
-        try:
-            with tqdm(total=len(views), desc="fuse", unit="view", disable=not progress) as bar:
-                return fuse_views(depths, confs_, cameras, colors, sources,
-                                  min_confidence=settings["min_confidence"],
-                                  max_rel_depth_diff=settings["max_rel_depth_diff"],
-                                  max_reproj_error=settings["max_reproj_error"],
-                                  min_views=settings["min_views"], dedup=settings["dedup"],
-                                  max_normal_error=settings["max_normal_error"],
-                                  masks=view_masks if mask_files else None,
-                                  progress=lambda i: bar.update(1))
-        finally:
-            for f in colors:
-                f.cancel()
+    resident = max(1, RESIDENT_PIXELS // max(h * w for h, w in shapes))
+    with tqdm(total=len(views), desc="fuse", unit="view", disable=not progress) as bar:
+        return fuse_streamed(shapes, load, sources, resident,
+                             min_confidence=settings["min_confidence"],
+                             max_rel_depth_diff=settings["max_rel_depth_diff"],
+                             max_reproj_error=settings["max_reproj_error"],
+                             min_views=settings["min_views"], dedup=settings["dedup"],
+                             max_normal_error=settings["max_normal_error"],
+                             progress=lambda i: bar.update(1))
+
+
+def _depth_shape(root: Path, v: ws.View) -> tuple[int, int]:
+    """(height, width) of a view's depth map, from its header."""
+    try:
+        return read_pfm_shape(ws.depth_paths(root, v.index)["depth"])
+    except CiderError as e:
+        raise CiderError(f"{e}; rerun 'cider depth {root}' to make it again") from None
 
 
 def _summary_from_record(record: dict) -> dict:

@@ -51,6 +51,7 @@ the same bytes either way.
 """
 from __future__ import annotations
 
+import bisect
 import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -76,6 +77,21 @@ class FusionResult:
     num_views: np.ndarray  # (P,) int32: consistent views of each point, the reference included
     stats: dict = field(default_factory=dict)
     ref_views: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (P,) reference view (list position)
+    loads: int = 0  # views read (a view read again after it was dropped counts again)
+
+
+@dataclass
+class ViewMaps:
+    """One view's inputs to fusion: ``depth`` (HxW, 0 = no depth), ``conf`` (HxW; None = all
+    confident), ``camera`` at the depth map's resolution, ``color`` (HxWx3 uint8 at the depth
+    resolution, or a ``concurrent.futures.Future`` of one; None = grey), ``mask`` (HxW bool; None
+    = everywhere)."""
+
+    depth: np.ndarray
+    conf: np.ndarray | None
+    camera: Camera
+    color: np.ndarray | Future | None = None
+    mask: np.ndarray | None = None
 
 
 def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
@@ -85,122 +101,177 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
                dedup: bool = True, max_normal_error: float | None = None,
                progress: Callable[[int], None] | None = None) -> FusionResult:
-    """Fuse depth maps by geometric consistency (see the module docstring for the method).
+    """Fuse depth maps by geometric consistency (see the module docstring for the method), all
+    views in memory: :func:`fuse_streamed` with every view resident.
 
-    ``depths[i]`` (HxW, 0 = no depth), ``confs[i]`` (HxW; None = all confident),
-    ``cameras[i]`` at the depth map's resolution, ``colors[i]`` (HxWx3 uint8 at the depth
-    resolution, or a ``concurrent.futures.Future`` of one, waited for only when the colours are
-    summed at the end, so that decoding can overlap the fusion; None = grey), ``sources[i]``:
-    positions in these lists of the views to check view i against, ``masks[i]``: optional HxW
-    bool, False pixels are neither reference nor evidence.  ``max_normal_error``: degrees, or
-    None (no normal check).  ``progress(i)`` is called after reference view ``i``.
-
-    Each reference view is checked against all its sources in one batched pass (arrays of
-    sources x candidates); every point's sums (position, normal, colour) are taken at the end,
-    over the reference pixel first and then the consistent source pixels in the order of the
-    sources, as the plain per-pair loop does (``tests/fuse/fuse_reference.py``).
-
-    ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view
-    (``per_view``): ``candidates`` (confident pixels), ``already_fused`` (skipped by dedup),
-    ``fused`` (points emitted with this view as reference).
+    ``depths[i]``, ``confs[i]``, ``cameras[i]``, ``colors[i]`` and ``masks[i]`` as the fields of
+    :class:`ViewMaps` (``confs``, ``colors``, ``masks``: None for none), ``sources[i]``:
+    positions in these lists of the views to check view i against.  The rest as for
+    :func:`fuse_streamed`.
     """
     n = len(depths)
     _check_inputs(depths, confs, cameras, colors, sources, masks)
+
+    def load(i):
+        return ViewMaps(depths[i], None if confs is None else confs[i], cameras[i],
+                        None if colors is None else colors[i], None if masks is None else masks[i])
+
+    return fuse_streamed([np.shape(d) for d in depths], load, sources, n, min_confidence=min_confidence,
+                         max_rel_depth_diff=max_rel_depth_diff, max_reproj_error=max_reproj_error,
+                         min_views=min_views, dedup=dedup, max_normal_error=max_normal_error, progress=progress)
+
+
+def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
+                  sources: Sequence[Sequence[int]], resident: int, *, min_confidence: float = 0.8,
+                  max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0, min_views: int = 3,
+                  dedup: bool = True, max_normal_error: float | None = None,
+                  progress: Callable[[int], None] | None = None) -> FusionResult:
+    """Fuse the views ``0 .. len(shapes) - 1`` (view ``i``: an HxW depth map of ``shapes[i]``,
+    its maps read by ``load(i)``) with at most ``resident`` views in memory at a time (at least
+    a reference and its sources are).
+
+    The references run in order.  Before a run of consecutive references, the views they need
+    (themselves and their ``sources``) that are not in memory are loaded, in threads; to make
+    room, the views needed again the latest (or never) are dropped: a view is read again only
+    where ``resident`` is smaller than the neighbourhoods.  What a dropped view keeps is which of
+    its pixels are fused already (*dedup*, a bit per pixel), so the result is the same bytes
+    whatever ``resident`` is.
+
+    Each reference view is checked against all its sources in one batched pass (arrays of
+    sources x candidates); its points' sums (position, normal, colour) are taken over the
+    reference pixel first and then the consistent source pixels in the order of the sources,
+    as the plain per-pair loop does (``tests/fuse/fuse_reference.py``).
+    ``max_normal_error``: degrees, or None (no normal check).  ``progress(i)`` is called after
+    reference view ``i``.
+
+    ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view (``per_view``): ``candidates`` (confident
+    pixels), ``already_fused`` (skipped by dedup), ``fused`` (points emitted with this view as
+    reference).
+    """
+    n = len(shapes)
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
     min_cos_normal = _min_cos_normal(max_normal_error)
-    depths = [np.ascontiguousarray(d, dtype=np.float32) for d in depths]
-    valid = [_valid_map(depths[i], None if confs is None or confs[i] is None else np.asarray(confs[i]),
-                        min_confidence, None if masks is None else masks[i]) for i in range(n)]
-    V = _Views(depths, valid, cameras)
-    proj = [_projection(c) for c in cameras]
-    if min_cos_normal is not None:
-        V.normals_at(np.flatnonzero(V.valid))  # every pixel may be a reference or a source
+    need = [[r] + [int(s) for s in sources[r]] for r in range(n)]
+    capacity = min(n, max([resident] + [len(set(x)) for x in need]))
+    V = _Views(shapes, capacity)
+    uses: list[list[int]] = [[] for _ in range(n)]  # the references that need each view, in order
+    for r, x in enumerate(need):
+        for i in set(x):
+            uses[i].append(r)
 
-    # contributions of the kept points: global pixel and point id, per reference the reference
-    # pixels first, then the consistent source pixels in source order
-    contrib_pix, contrib_pt, out_cnt, out_ref, per_view = [], [], [], [], []
-    num_points = 0
+    out = {"points": [], "colors": [], "normals": [], "count": [], "ref": []}
+    per_view, loads = [], 0
     with ThreadPoolExecutor(max_workers=THREADS) as pool:
-        for r in range(n):
-            H, W = depths[r].shape
-            a = V.offset[r]
-            valid_r = V.valid[a:a + H * W]
-            used_r = V.used[a:a + H * W]
-            flat_r = np.flatnonzero(valid_r & ~used_r)
-            already = int(np.count_nonzero(valid_r & used_r))
-            g_r = a + flat_r
-            N = len(flat_r)
-            src = [int(s) for s in sources[r]]
-            if src and N:
-                geo = _SourceGeometry(V, proj, depths, src)
-                depth_r = depths[r].ravel()
-                # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
-                # every candidate's pairs lie in one block, by source: the order of the sums holds
-                # (independent: in threads where there are many, numpy releases the GIL; with a
-                # few short blocks the threads' handing over of the GIL costs more than it gains)
-                step = max(256, _BLOCK // len(src))
-                starts = range(0, N, step)
-                found = list((pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
-                    V, geo, proj[r], flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
-                    min_cos_normal), starts))
-                cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
-                g_s = np.concatenate([g for _, g in found])
-            else:
-                cand = g_s = np.zeros(0, np.int64)
-            if V.kernel is not None:  # the same, in one pass
-                kept_count, pix_r, pt_r = V.kernel.collect(cand, g_s, N, g_r, min_views, num_points, dedup, V.used)
-                contrib_pix.append(pix_r)
-                contrib_pt.append(pt_r)
-                out_cnt.append(kept_count)
-                nk = len(kept_count)
-            else:
-                count = 1 + np.bincount(cand, minlength=N)  # the reference and its consistent pairs
-                keep = count >= min_views
-                nk = int(np.count_nonzero(keep))
-                rank = np.cumsum(keep) - 1  # candidate position -> kept position
-                kept = keep[cand]
-                g_src = g_s[kept]
-                contrib_pix += [g_r[keep], g_src]
-                contrib_pt += [num_points + np.arange(nk), num_points + rank[cand[kept]]]
-                if dedup:
-                    V.used[g_src] = True
-                    V.used[g_r[keep]] = True
-                out_cnt.append(count[keep].astype(np.int32))
-            num_points += nk
-            out_ref.append(np.full(nk, r, np.int32))
-            per_view.append({"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk})
-            if progress is not None:
-                progress(r)
+        r = 0
+        while r < n:
+            # the next references whose views fit in memory together
+            want, end = set(need[r]), r + 1
+            while end < n and len(want | set(need[end])) <= capacity:
+                want |= set(need[end])
+                end += 1
+            missing = sorted(i for i in want if not V.resident(i))
 
-    num_views = np.concatenate(out_cnt) if out_cnt else np.zeros(0, np.int32)
+            def next_use(i):
+                k = bisect.bisect_left(uses[i], end)
+                return uses[i][k] if k < len(uses[i]) else n
+
+            V.make_room(len(missing), keep=want, next_use=next_use)
+            maps = list(pool.map(lambda i: _prepared(load(i), shapes[i], i, min_confidence), missing))
+            list(pool.map(lambda im: V.load(*im), zip(missing, maps)))
+            del maps
+            if min_cos_normal is not None and missing:  # every pixel may be a reference or a source
+                V.normals_at(np.concatenate([V.start(i) + np.flatnonzero(V.valid[V.start(i):V.start(i) + V.slot_size])
+                                             for i in missing]), views=missing)
+            loads += len(missing)
+            for ref in range(r, end):
+                per_view.append(_fuse_reference(V, pool, ref, need[ref][1:], min_views, dedup, max_reproj_error,
+                                                max_rel_depth_diff, min_cos_normal, out))
+                if progress is not None:
+                    progress(ref)
+            r = end
+
+    num_views = np.concatenate(out["count"]) if out["count"] else np.zeros(0, np.int32)
     ks, cnt = np.unique(num_views, return_counts=True)
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
         "per_view": per_view,
     }
-    if n == 0:
+    if not out["points"]:
         z = np.zeros((0, 3), np.float32)
-        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views, stats)
-    pix, pt = np.concatenate(contrib_pix), np.concatenate(contrib_pt)
-    V.normals_at(pix)
-    color_table = _color_table(colors, depths, V.sentinel + 1)
-    num_views = num_views.astype(np.int32)
-    if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
-        points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, color_table, num_points),
-                                               num_views)
-    else:
-        def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
-            return np.stack([np.bincount(pt, weights=table[j, pix], minlength=num_points) for j in range(3)], axis=1)
+        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views.astype(np.int32), stats, loads=loads)
+    return FusionResult(np.concatenate(out["points"]), np.concatenate(out["colors"]), np.concatenate(out["normals"]),
+                        num_views.astype(np.int32), stats, np.concatenate(out["ref"]), loads)
 
-        k = num_views.astype(np.float64)[:, None]
-        sum_nrm = sums(V.normal)
-        points = (sums(V.X) / k).astype(np.float32)
-        norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
-        normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-        col = np.clip(np.round(sums(color_table) / k), 0, 255).astype(np.uint8)
-    return FusionResult(points, col, normals, num_views, stats, np.concatenate(out_ref))
+
+def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, dedup: bool, max_reproj_error: float,
+                    max_rel_depth_diff: float, min_cos_normal: float | None, out: dict) -> dict:
+    """The points of reference view ``r`` (its sources ``src`` in memory), appended to ``out``;
+    returns the view's statistics."""
+    H, W = V.shape[r]
+    a = V.start(r)
+    valid_r = V.valid[a:a + H * W]
+    used_r = V.used[a:a + H * W]
+    flat_r = np.flatnonzero(valid_r & ~used_r)
+    already = int(np.count_nonzero(valid_r & used_r))
+    g_r = a + flat_r
+    N = len(flat_r)
+    if src and N:
+        geo = _SourceGeometry(V, src)
+        depth_r = V.depth[r].ravel()
+        # in blocks of candidates, so that the (sources x block) temporaries stay in cache;
+        # every candidate's pairs lie in one block, by source: the order of the sums holds
+        # (independent: in threads where there are many, numpy releases the GIL; with a
+        # few short blocks the threads' handing over of the GIL costs more than it gains)
+        step = max(256, _BLOCK // len(src))
+        starts = range(0, N, step)
+        Pr = V.proj[r]
+        found = list((pool.map if len(starts) >= _THREADED_BLOCKS else map)(lambda i: _consistent_pairs(
+            V, geo, Pr, flat_r[i:i + step], a, W, depth_r, max_reproj_error, max_rel_depth_diff,
+            min_cos_normal), starts))
+        cand = np.concatenate([c + i for (c, _), i in zip(found, starts)])
+        g_s = np.concatenate([g for _, g in found])
+    else:
+        cand = g_s = np.zeros(0, np.int64)
+    # contributions of the kept points: pixel and point, the reference pixels first, then the
+    # consistent source pixels in source order
+    if V.kernel is not None:  # the same, in one pass
+        count, pix, pt = V.kernel.collect(cand, g_s, N, g_r, min_views, 0, dedup, V.used)
+        nk = len(count)
+    else:
+        count = 1 + np.bincount(cand, minlength=N)  # the reference and its consistent pairs
+        keep = count >= min_views
+        nk = int(np.count_nonzero(keep))
+        rank = np.cumsum(keep) - 1  # candidate position -> kept position
+        kept = keep[cand]
+        g_src = g_s[kept]
+        pix = np.concatenate([g_r[keep], g_src])
+        pt = np.concatenate([np.arange(nk), rank[cand[kept]]])
+        if dedup:
+            V.used[g_src] = True
+            V.used[g_r[keep]] = True
+        count = count[keep].astype(np.int32)
+    if nk:
+        V.normals_at(pix, views=[r] + src)
+        if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
+            points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, V.color, nk), count)
+        else:
+            def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+                return np.stack([np.bincount(pt, weights=table[j, pix], minlength=nk) for j in range(3)], axis=1)
+
+            k = count.astype(np.float64)[:, None]
+            sum_nrm = sums(V.normal)
+            points = (sums(V.X) / k).astype(np.float32)
+            norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+            normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+            col = np.clip(np.round(sums(V.color) / k), 0, 255).astype(np.uint8)
+        out["points"].append(points)
+        out["colors"].append(col)
+        out["normals"].append(normals)
+        out["count"].append(count)
+        out["ref"].append(np.full(nk, r, np.int32))
+    return {"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk}
 
 
 # --- the rule: a block of reference pixels against the sources ------------------------------
@@ -253,14 +324,15 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
 # --- the per-pixel tables the rule reads -----------------------------------------------------
 
 class _Views:
-    """All views' per-pixel data, flat and concatenated (view ``i`` at ``offset[i]`` ... +
-    ``H_i W_i``), plus one sentinel pixel at the end that is never valid: validity, depth, and at
+    """The per-pixel data of the views in memory, flat: ``capacity`` slots of the largest view's
+    pixels (view ``i`` at :meth:`start` ``(i)`` ... + ``H_i W_i`` while in memory), plus one
+    sentinel pixel at the end that is never valid: validity, *dedup*'s used flags, colours, and at
     valid pixels the back-projected world point (x, y, z) and the world normal (0 elsewhere)."""
 
-    def __init__(self, depths: list[np.ndarray], valid: list[np.ndarray], cameras: Sequence[Camera]):
-        sizes = [d.size for d in depths]
-        self.offset = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        total = int(self.offset[-1]) + 1  # + the sentinel
+    def __init__(self, shapes: Sequence[tuple[int, int]], capacity: int):
+        self.shape = [tuple(int(x) for x in s) for s in shapes]
+        self.slot_size = max([h * w for h, w in self.shape] + [1])
+        total = capacity * self.slot_size + 1  # + the sentinel
         self.sentinel = total - 1
         self.valid = np.zeros(total, bool)
         self.kernel = kernel.KERNEL  # the compiled kernel, or None: numpy
@@ -271,19 +343,57 @@ class _Views:
             self.XN = None
             self.X = np.zeros((3, total))
             self.normal = np.zeros((3, total))  # filled by normals_at, for the pixels that need them
+        self.color = np.full((3, total), 128, np.uint8)  # (uint8: the same exact integer sums as float)
         self._have_normal = np.zeros(total, bool)
         self.used = np.zeros(total, bool)
-        self._depths, self._cameras = depths, cameras
+        self.offset = np.full(len(shapes), -1, np.int64)  # view -> its slot's first pixel (-1: not in memory)
+        self.free = list(range(capacity - 1, -1, -1))
+        self.depth: dict[int, np.ndarray] = {}
+        self.camera: dict[int, Camera] = {}
+        self.proj: dict[int, np.ndarray] = {}
+        self._used_of_dropped: dict[int, np.ndarray] = {}  # view -> its used flags, bit-packed
 
-        def fill(i):  # independent per view: in threads (numpy releases the GIL)
-            self._fill(i, depths[i], valid[i], cameras[i])
+    def resident(self, i: int) -> bool:
+        return self.offset[i] >= 0
 
-        with ThreadPoolExecutor(max_workers=THREADS) as pool:
-            list(pool.map(fill, range(len(depths))))
+    def start(self, i: int) -> int:
+        return int(self.offset[i])
 
-    def _fill(self, i: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
-        a, b = self.offset[i], self.offset[i + 1]
-        self.valid[a:b] = valid.ravel()
+    def make_room(self, k: int, keep: set, next_use: Callable[[int], int]) -> None:
+        """Free at least ``k`` slots, dropping the views not in ``keep`` needed again the latest."""
+        if len(self.free) >= k:
+            return
+        others = sorted((i for i in np.flatnonzero(self.offset >= 0) if int(i) not in keep),
+                        key=lambda i: (-next_use(int(i)), int(i)))
+        for i in others[:k - len(self.free)]:
+            self.drop(int(i))
+
+    def drop(self, i: int) -> None:
+        a, size = self.start(i), self.shape[i][0] * self.shape[i][1]
+        self._used_of_dropped[i] = np.packbits(self.used[a:a + size])
+        self.valid[a:a + self.slot_size] = False
+        self.used[a:a + self.slot_size] = False
+        self._have_normal[a:a + self.slot_size] = False
+        for table in (self.depth, self.camera, self.proj):
+            del table[i]
+        self.offset[i] = -1
+        self.free.append(a // self.slot_size)
+
+    def load(self, i: int, m: tuple) -> None:
+        """View ``i`` into a free slot: ``m`` = (depth, valid, camera, colours) (:func:`_prepared`).
+        Independent per view: may run in threads (numpy and the kernel release the GIL)."""
+        depth, valid, cam, color = m
+        a = self.free.pop() * self.slot_size
+        size = depth.size
+        self.offset[i] = a
+        self.depth[i], self.camera[i], self.proj[i] = depth, cam, _projection(cam)
+        self.valid[a:a + size] = valid.ravel()
+        if i in self._used_of_dropped:
+            self.used[a:a + size] = np.unpackbits(self._used_of_dropped.pop(i), count=size).astype(bool)
+        self.color[:, a:a + size] = 128 if color is None else color.reshape(-1, 3).T
+        self._fill(a, depth, valid, cam)
+
+    def _fill(self, a: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
         if self.kernel is not None:
             self.kernel.backproject(depth, valid, np.linalg.inv(cam.K), cam.R, cam.t, self.XN, int(a))
             return
@@ -293,20 +403,27 @@ class _Views:
         for j in range(3):
             self.X[j, flat] = X[j]
 
-    def normals_at(self, pixels: np.ndarray) -> None:
-        """Fills the world normals table (``normal``, and ``XN`` with the kernel) at the global
-        ``pixels`` (only the fused
-        points' pixels need normals: computed per pixel from its neighbourhood, so a subset gives
-        the same values as all valid pixels)."""
-        need = np.zeros(self.valid.size, bool)
-        need[pixels] = True
-        need &= ~self._have_normal  # computed by an earlier call
-        self._have_normal |= need
+    def normals_at(self, pixels: np.ndarray, views: list[int] | None = None) -> None:
+        """Fills the world normals table (``normal``, and ``XN`` with the kernel) at the
+        ``pixels`` (of ``views``, default: every view in memory; only the fused points' pixels
+        need normals: computed per pixel from its neighbourhood, so a subset gives the same
+        values as all valid pixels)."""
+        views = [int(i) for i in np.flatnonzero(self.offset >= 0)] if views is None else views
+        slot = pixels // self.slot_size
+        todo = {}  # view -> its flat pixels that need a normal (each view's slot alone: not all memory)
+        for i in views:
+            a, size = self.start(i), self.depth[i].size
+            mine = pixels[slot == a // self.slot_size] - a
+            need = np.zeros(size, bool)
+            need[mine] = True
+            need &= ~self._have_normal[a:a + size]  # computed by an earlier call
+            self._have_normal[a:a + size] |= need
+            todo[i] = np.flatnonzero(need)
 
         def fill(i):  # independent per view: in threads (numpy releases the GIL)
-            depth, cam = self._depths[i], self._cameras[i]
-            a, b = self.offset[i], self.offset[i + 1]
-            flat = np.flatnonzero(need[a:b])
+            depth, cam = self.depth[i], self.camera[i]
+            a = self.start(i)
+            flat = todo[i]
             if not flat.size:
                 return
             if self.kernel is not None:
@@ -319,8 +436,7 @@ class _Views:
             for j in range(3):
                 self.normal[j, a + flat] = n_cam[:, 0] * R[0, j] + n_cam[:, 1] * R[1, j] + n_cam[:, 2] * R[2, j]
 
-        views = range(len(self._depths))
-        if np.count_nonzero(need) < _THREADED_NORMALS * len(views):  # small views: the GIL hand-over costs more
+        if sum(f.size for f in todo.values()) < _THREADED_NORMALS * len(views):  # small views: the GIL hand-over costs more
             list(map(fill, views))
         else:
             with ThreadPoolExecutor(max_workers=THREADS) as pool:
@@ -331,14 +447,30 @@ class _SourceGeometry:
     """The sources of one reference, stacked for broadcasting over (source, candidate): their
     projections (rows of ``[K R | K t]``), sizes and offsets in :class:`_Views`."""
 
-    def __init__(self, V: _Views, proj: list[np.ndarray], depths: list[np.ndarray], src: list[int]):
+    def __init__(self, V: _Views, src: list[int]):
         # flat and contiguous (what the compiled kernel reads); the (m, 1) columns are views of them
-        self.P34 = np.stack([proj[s] for s in src]).astype(np.float64)  # (m, 3, 4)
-        self.W1 = np.array([depths[s].shape[1] for s in src], np.float64)
-        self.H1 = np.array([depths[s].shape[0] for s in src], np.float64)
+        self.P34 = np.stack([V.proj[s] for s in src]).astype(np.float64)  # (m, 3, 4)
+        self.W1 = np.array([V.shape[s][1] for s in src], np.float64)
+        self.H1 = np.array([V.shape[s][0] for s in src], np.float64)
         self.offset1 = V.offset[src].astype(np.float64)
         self.P = [[self.P34[:, i, j, None] for j in range(4)] for i in range(3)]  # each (m, 1)
         self.W, self.H, self.offset = self.W1[:, None], self.H1[:, None], self.offset1[:, None]
+
+
+def _prepared(m: ViewMaps, shape: tuple[int, int], i: int, min_confidence: float) -> tuple:
+    """(depth float32, valid, camera, colours or None) of a loaded view, its shapes checked."""
+    depth = np.ascontiguousarray(m.depth, dtype=np.float32)
+    if depth.shape != tuple(shape) or (m.camera.height, m.camera.width) != depth.shape:
+        raise ValueError(f"fuse_views: depth map {i} is {depth.shape[::-1]} (WxH) but its camera "
+                         f"is {m.camera.width}x{m.camera.height} (expected {tuple(shape)[::-1]}); "
+                         "pass cameras at the depth resolution")
+    color = m.color.result() if isinstance(m.color, Future) else m.color
+    if color is not None:
+        color = np.asarray(color)
+        if color.shape != depth.shape + (3,):
+            raise ValueError(f"fuse_views: colour image {i} has shape {color.shape}, expected {depth.shape + (3,)}")
+    valid = _valid_map(depth, None if m.conf is None else np.asarray(m.conf), min_confidence, m.mask)
+    return depth, valid, m.camera, color
 
 
 def _valid_map(depth: np.ndarray, conf: np.ndarray | None, min_confidence: float,
@@ -398,24 +530,3 @@ def _min_cos_normal(max_normal_error: float | None) -> float | None:
     if not 0 < e:
         raise ValueError(f"max_normal_error must be positive (degrees), got {max_normal_error}")
     return None if e >= 180 else float(np.cos(np.radians(e)))
-
-
-def _color_table(colors, depths: list[np.ndarray], total: int) -> np.ndarray:
-    """(3, total) uint8 colours of all views' pixels, concatenated like :class:`_Views`
-    (grey 128 for views without colours); resolves colour futures, checking their shapes.
-    (uint8, not float: an eighth of the memory to gather from, the same exact integer sums.)"""
-    table = np.full((3, total), 128, np.uint8)
-    if colors is None:
-        return table
-    a = 0
-    for i, d in enumerate(depths):
-        c = colors[i]
-        if isinstance(c, Future):
-            c = c.result()
-        if c is not None:
-            c = np.asarray(c)
-            if c.shape != d.shape + (3,):
-                raise ValueError(f"fuse_views: colour image {i} has shape {c.shape}, expected {d.shape + (3,)}")
-            table[:, a:a + d.size] = c.reshape(-1, 3).T
-        a += d.size
-    return table

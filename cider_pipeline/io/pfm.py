@@ -30,6 +30,22 @@ def write_pfm(path, data: np.ndarray) -> None:
             f.write(np.ascontiguousarray(np.flipud(data)).astype("<f4").tobytes())
 
 
+def read_pfm_shape(path) -> tuple[int, int]:
+    """(height, width) of a PFM file, from its header alone."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            if f.readline().rstrip() not in (b"PF", b"Pf"):
+                raise CiderError(f"{path}: not a PFM file")
+            dims = re.match(rb"^\s*(\d+)\s+(\d+)\s*$", f.readline())
+    except OSError as e:
+        raise CiderError(f"{path}: cannot read PFM ({e})") from None
+    if not dims:
+        raise CiderError(f"{path}: malformed PFM header")
+    w, h = map(int, dims.groups())
+    return h, w
+
+
 def read_pfm(path) -> np.ndarray:
     path = Path(path)
     try:

@@ -126,12 +126,13 @@ def test_consistent_pairs_equal_numpys():
     """The pairs themselves, in the same order, on one reference of the sphere scene."""
     cams, depths, confs, sources = sphere_scene(n=8)
     valid = [consistency._valid_map(d, c, 0.8, None) for d, c in zip(depths, confs)]
-    V = consistency._Views(depths, valid, cams)
+    V = consistency._Views([d.shape for d in depths], len(depths))
+    for i, (d, c, cam) in enumerate(zip(depths, confs, cams)):
+        V.load(i, consistency._prepared(consistency.ViewMaps(d, c, cam), d.shape, i, 0.8))
     V.normals_at(np.flatnonzero(V.valid))
-    proj = [consistency._projection(c) for c in cams]
-    geo = consistency._SourceGeometry(V, proj, depths, sources[0])
+    geo = consistency._SourceGeometry(V, sources[0])
     flat_r = np.flatnonzero(valid[0])
-    args = (V, geo, proj[0], flat_r, 0, 64, depths[0].ravel(), 1.0, 0.01, np.cos(np.radians(10)))
+    args = (V, geo, V.proj[0], flat_r, V.start(0), 64, depths[0].ravel(), 1.0, 0.01, np.cos(np.radians(10)))
     cand, g_s = consistency._consistent_pairs(*args)
     V.kernel = None  # the numpy path, on the same tables
     cand_np, g_np = consistency._consistent_pairs(*args)

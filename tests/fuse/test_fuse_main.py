@@ -178,13 +178,13 @@ def test_main_checks_the_sources_depth_uses(tmp_path, monkeypatch):
     pairs[0] = [(s, sc if k < 2 else 0.1 / k) for k, (s, sc) in enumerate(pairs[0])]
     mvsnet.write_pair(root / "pair.txt", [pairs[i] for i in range(n)])
     seen = []
-    orig = fuse.fuse_views
+    orig = fuse.fuse_streamed
 
-    def recording(depths, confs, cameras, colors, sources, *a, **k):
+    def recording(shapes, load, sources, *a, **k):
         seen.append([list(s) for s in sources])
-        return orig(depths, confs, cameras, colors, sources, *a, **k)
+        return orig(shapes, load, sources, *a, **k)
 
-    monkeypatch.setattr(fuse, "fuse_views", recording)
+    monkeypatch.setattr(fuse, "fuse_streamed", recording)
     fuse.main(root, progress=False)
     assert seen[-1][0] == [s for s, _ in pairs[0][:2]]
     assert all(seen[-1][i] == [s for s, _ in pairs[i]] for i in range(1, n))  # scores 8..2 of 8: all kept

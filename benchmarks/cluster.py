@@ -2,9 +2,10 @@
 
     flock /tmp/cider-cpu.lock nice python benchmarks/cluster.py --out bench/cluster.json
     python benchmarks/cluster.py --data PATH/dtu_scan37 --views 6 --max-size 800 --workers 2 --threads 1 --local-threads 2
+    flock /tmp/cider-cpu.lock nice python benchmarks/cluster.py --data PATH/fountain-P11 --views 4 --max-size 1600 --out bench/cluster_fountain.json
 
 A workspace of ``--views`` consecutive views of the set (GT cameras, no SfM) is made under
-``bench/cluster/``; then, in this one invocation, on copies of it:
+``bench/cluster_SET/``; then, in this one invocation, on copies of it:
 
 - ``local``: ``depth.main`` in this process with ``--local-threads`` torch threads;
 - ``cluster``: ``depth.main(cluster=RayCluster(workers, threads))``, which starts a local Ray
@@ -39,8 +40,16 @@ from cider_pipeline import depth, depth_cluster, sfm  # noqa: E402
 DATA = Path(os.environ.get("CIDER_SHARED_DATA") or REPO.parent / "shared" / "data") / "dtu_scan37"
 
 
+def gt_cameras(data: Path) -> Path:
+    """The GT cameras of a shared set: DTU's cameras.npz, Strecha's gt_dense_cameras/ or Middlebury's *_par.txt."""
+    for p in [data / "cameras.npz", data / "gt_dense_cameras"] + sorted(data.glob("*_par.txt")):
+        if p.exists():
+            return p
+    raise SystemExit(f"{data}: no GT cameras found")
+
+
 def make_workspace(data: Path, views: int, out: Path) -> Path:
-    """A workspace of the first ``views`` images of the DTU-format set ``data`` with its GT cameras."""
+    """A workspace of the first ``views`` images of the set ``data`` with its GT cameras."""
     photos = out / "photos"
     if photos.exists():
         shutil.rmtree(photos)
@@ -48,7 +57,7 @@ def make_workspace(data: Path, views: int, out: Path) -> Path:
     for p in sorted((data / "images").iterdir())[:views]:
         shutil.copy(p, photos / p.name)
     root = out / "ws"
-    sfm.main(photos, root, cameras=data / "cameras.npz", progress=False)
+    sfm.main(photos, root, cameras=gt_cameras(data), progress=False)
     return root
 
 
@@ -72,7 +81,7 @@ def main():
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "cluster.json")
     a = ap.parse_args()
 
-    root = make_workspace(a.data, a.views, REPO / "bench" / "cluster")
+    root = make_workspace(a.data, a.views, REPO / "bench" / f"cluster_{a.data.name}")
     settings = dict(max_size=a.max_size, num_depths=a.num_depths, progress=False)
 
     torch.set_num_threads(a.local_threads)

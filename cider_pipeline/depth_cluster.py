@@ -107,10 +107,10 @@ def parse_cluster(spec: str | None, workers: int | None = None, threads_per_work
         if workers is not None or threads_per_worker is not None:
             raise CiderError("--workers and --threads-per-worker need --cluster ray[=ADDRESS]")
         return None
-    engine, _, address = spec.partition("=")
+    engine, sep, address = spec.partition("=")
     if engine.strip().lower() != "ray":
         raise CiderError(f"--cluster {spec!r}: the engine must be ray (--cluster ray or --cluster ray=HOST:PORT)")
-    if _ and not address.strip():
+    if sep and not address.strip():
         raise CiderError("--cluster ray=: give the address, e.g. --cluster ray=10.0.0.5:6379 (or --cluster ray)")
     return RayCluster(address.strip() or None, workers, 1 if threads_per_worker is None else threads_per_worker)
 

@@ -90,8 +90,16 @@ def test_cluster_run_is_byte_identical_to_a_local_run_and_resumes(ray_session, t
     assert again["computed"] == 0 and again["skipped"] == len(NAMES)
 
 
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 def worker_pids() -> list[int]:
-    """Process ids of this machine's depth workers (Ray names an actor's process after its class)."""
+    """Process ids of the depth workers of this process's Ray session (Ray names an actor's
+    process after its class; the local cluster's processes descend from this one)."""
     pids = []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -100,7 +108,11 @@ def worker_pids() -> list[int]:
             except OSError:
                 continue
             if cmd.startswith(b"ray::DepthWorker"):
-                pids.append(int(d.name))
+                p = int(d.name)
+                while p > 1 and p != os.getpid():
+                    p = _parent(p)
+                if p == os.getpid():
+                    pids.append(int(d.name))
     return pids
 
 

@@ -3,6 +3,7 @@ worker processes on 127.0.0.1 computes ten views of examples/templeSparseRing (G
 bytes of a local run with the same thread count, still does when a worker is killed mid-run, and
 an address nothing answers at is a one-line error.  One Ray session serves the module.
 """
+import importlib.util
 import os
 import shutil
 import signal
@@ -22,6 +23,8 @@ from cider_pipeline.utils import CiderError, read_json
 from conftest import EXAMPLE, one_line_error, run
 
 NAMES = [f"templeSR{i:04d}.png" for i in range(1, 11)]
+NO_RAY = "ray is not installed (pip install 'cider-mvs[cluster]')"
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason=NO_RAY)
 SETTINGS = dict(max_size=256, num_depths=24, num_views=3)
 
 
@@ -31,7 +34,7 @@ def ray_session():
     try:
         import ray
     except ImportError:
-        pytest.skip("ray is not installed (pip install 'cider-mvs[cluster]')")
+        pytest.skip(NO_RAY)
     depth_cluster.start_local(depth_cluster.import_ray(local=True), num_cpus=2)
     yield ray
     ray.shutdown()
@@ -152,6 +155,7 @@ def test_a_worker_killed_mid_run_and_the_run_still_completes_identically(ray_ses
     assert_same_depth(root, local)
 
 
+@needs_ray
 def test_an_unreachable_address_is_a_one_line_error(tiny_workspace):
     with socket.socket() as s:  # a loopback port nothing listens at
         s.bind(("127.0.0.1", 0))
@@ -159,7 +163,7 @@ def test_an_unreachable_address_is_a_one_line_error(tiny_workspace):
     code, out = run("depth", tiny_workspace, "--cluster", f"ray=127.0.0.1:{port}", "--max-size", 64,
                     "--num-depths", 8)
     assert code != 0
-    assert f"cannot reach the Ray cluster" in one_line_error(out) and f"127.0.0.1:{port}" in out
+    assert "cannot reach the Ray cluster" in one_line_error(out) and f"127.0.0.1:{port}" in out
     assert not ws.depth_paths(tiny_workspace, 0)["depth"].exists()
 
 

@@ -1,8 +1,9 @@
 """Geometric-consistency fusion: per-view depth maps to one coloured point cloud with normals.
 
 Fusion's consistency rule lives here: :func:`_consistent_pairs` checks it (steps 2-3 below) for
-a block of a reference view's pixels against all its sources, :func:`fuse_views` runs it over
-the views in order and turns the pixels that pass into points (step 4).
+a block of a reference view's pixels against all its sources, :func:`fuse_streamed` runs it over
+the views in order, with a bounded number of views in memory, and turns the pixels that pass into
+points (step 4); :func:`fuse_views` does the same on views already in memory.
 
 Geometric-consistency fusion of MVSNet (Yao et al., ECCV 2018, sec. 4.2), which CIDER reuses:
 a reference pixel survives when its depth is confident and agrees with enough source views.

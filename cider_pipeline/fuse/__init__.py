@@ -74,8 +74,9 @@ confs = {
 
 #: depth pixels of views fusion holds in memory at once (at least a reference and its sources):
 #: its memory is this many pixels' tables (about 60 bytes each) plus the cloud, whatever the
-#: number of views (docs/BENCHMARKS.md, "Fusion memory")
-RESIDENT_PIXELS = 1 << 22
+#: number of views (docs/BENCHMARKS.md, "Fusion memory"); 8 M holds a reference and 10 sources
+#: of full-resolution 800x600 maps, so those are read once
+RESIDENT_PIXELS = 1 << 23
 
 #: settings that records written before they existed lack, with the value that behaves as
 #: those records did: left out of the record while they have it, so such a record stays valid

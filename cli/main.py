@@ -101,6 +101,10 @@ def sfm_options(f):
         click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
                      help="COLMAP camera model for the photos (SIMPLE_RADIAL, PINHOLE, OPENCV, ...)."),
         click.option("--single-camera", is_flag=True, help="All photos share one camera (same lens and size)."),
+        click.option("--second-pass/--no-second-pass", default=True, show_default=True,
+                     help="When the first SfM pass leaves photos unregistered, run a second one with "
+                          "stronger settings (DSP-SIFT, guided matching, a relaxed mapper, shared "
+                          "cameras) and keep the pass that registers more."),
         click.option("--max-image-size", type=int, default=None,
                      help="Longest image side for feature extraction (default: the preset's)."),
         click.option("--num-threads", type=int, default=-1, show_default=True, help="Threads (-1: all cores)."),
@@ -186,8 +190,8 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
         photos, out, o["sfm_preset"], matcher=None if o["matcher"] == "auto" else o["matcher"],
         mapper=o["mapper"], camera_model=o["camera_model"], single_camera=o["single_camera"],
         max_image_size=o["max_image_size"], num_threads=o["num_threads"], from_colmap=o["from_colmap"],
-        cameras=o["cameras"], all_models=o["all_models"], overwrite=overwrite, verbose=verbose,
-        progress=progress)
+        cameras=o["cameras"], all_models=o["all_models"], second_pass=o.get("second_pass", True), overwrite=overwrite,
+        verbose=verbose, progress=progress)
 
 
 def _run_depth(out, o, overwrite):
@@ -214,6 +218,11 @@ def _report_sfm(s):
         click.echo("sfm: up to date (skipped; --overwrite to redo)")
     click.echo(f"sfm: {s.get('registered', '?')} of {s.get('images', '?')} images registered, "
                f"{s.get('views', '?')} views with depth ranges")
+    passes = s.get("passes") or []
+    if len(passes) > 1:
+        click.echo("  " + "; ".join(
+            f"pass {p['pass']}: {p['registered']} of {p['images']} registered in {p['seconds']:.1f} s"
+            + (" (kept)" if p["kept"] else "") for p in passes))
     for r in s.get("rejected", []) or []:
         click.echo(f"  rejected view: {r}")
     for m in s.get("other_models", []) or []:

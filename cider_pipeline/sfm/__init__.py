@@ -10,7 +10,9 @@ a pinhole model with its images:
 * **full SfM** (the default, :func:`.modes.full_sfm`): the usable photos (:mod:`.photos`:
   unreadable, tiny and duplicate ones skipped with a warning; upright 8-bit RGB copies for
   COLMAP), then with pycolmap (:mod:`.colmap_steps`) SIFT features, matching (exhaustive,
-  sequential or spatial), incremental or global mapping into ``OUT/sfm/`` (``database.db``,
+  sequential or spatial), incremental or global mapping, and when that leaves photos
+  unregistered a second pass with stronger settings, the pass that registers more kept in
+  ``OUT/sfm/`` (``database.db``,
   ``models/N``: the model with most registered images is kept, the others are reported, and
   with ``all_models`` written as workspaces ``OUT/other_models/N``), undistortion to PINHOLE;
 * **known cameras** (``cameras=PATH``, :mod:`.known_cameras`): calibrated cameras matched to the
@@ -70,7 +72,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
          single_camera: bool = False, max_image_size: int | None = None, num_threads: int = -1,
          from_colmap=None, min_points_per_view: int = 10, num_sources: int = 10,
          overwrite: bool = False, verbose: bool = False, progress: bool = True,
-         cameras=None, all_models: bool = False) -> dict:
+         cameras=None, all_models: bool = False, second_pass: bool = True) -> dict:
     """Run SfM on the photos of ``image_dir`` (or import ``from_colmap``) into the workspace ``out_dir``.
 
     ``conf`` is a preset of :data:`confs` (``matcher`` and ``max_image_size`` override it).
@@ -84,6 +86,10 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     (``OUT/sfm/database.db``, ``OUT/sfm/models/0``).  ``camera_model``, ``single_camera``
     and ``mapper`` do not apply then.
 
+    Full SfM makes a second pass with stronger settings when the first leaves photos
+    unregistered (``second_pass``; see :func:`.modes.full_sfm`) and keeps the pass that
+    registers more.
+
     Returns a summary dict (also stored in ``OUT/records/sfm.json``): ``images`` (image files
     found), ``images_skipped`` (unreadable: name, reason), ``registered``, ``unregistered``
     (names), ``model`` and ``other_models`` (index, registered, points, reprojection error;
@@ -93,7 +99,12 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     ``accepted`` (indices), ``rejected`` (index, name, reason), ``num_points``,
     ``stage_times`` (seconds), ``skipped`` (True when the recorded result was up to date),
     ``cameras_from`` (the ``cameras`` path, or None) and ``cameras_unmatched`` (cameras of
-    ``cameras`` without an image).  With ``cameras``, ``registered`` counts the images that have
+    ``cameras`` without an image), ``passes`` (full SfM: each pass's number, ``registered``,
+    ``images`` COLMAP read, ``mean_reprojection_error``, ``cameras``, ``shared_cameras``,
+    ``focal_priors`` (cameras with an EXIF focal length), ``seconds`` and whether it was
+    ``kept``; None in the other modes), ``camera_groups`` (full SfM: the kept pass's cameras:
+    ``images``, ``size``, ``focal`` prior in pixels or None, ``focal_from``, the first
+    ``names``).  With ``cameras``, ``registered`` counts the images that have
     a camera and ``unregistered`` lists those without one.
     Raises CiderError for bad input (missing folder, too few images, failed reconstruction).
     """
@@ -112,7 +123,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
         mode = full_sfm(image_dir, resolve_conf(conf, matcher, max_image_size), matcher, mapper=mapper,
                         camera_model=camera_model, single_camera=single_camera, all_models=all_models,
                         num_threads=num_threads, progress=progress, num_sources=num_sources,
-                        min_points_per_view=min_points_per_view)
+                        min_points_per_view=min_points_per_view, second_pass=second_pass)
     settings = _jsonable({**mode.settings,  # and the writer's, the same in every mode
                           "min_points_per_view": int(min_points_per_view), "num_sources": int(num_sources)})
     times = {"inputs": time.perf_counter() - t}
@@ -207,6 +218,8 @@ def summarise(image_dir: Path, out: Path, mode: Mode, result: Reconstructed, vie
         "unregistered": result.unregistered,
         "model": result.stats,
         "other_models": result.other_models,
+        "passes": result.passes,
+        "camera_groups": result.camera_groups,
         "views": len(views["accepted"]),
         "view_names": views["view_names"],
         "accepted": views["accepted"],

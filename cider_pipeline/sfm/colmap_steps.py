@@ -4,7 +4,8 @@
   ``high``: feature, matching and mapping options); :func:`resolve_conf` applies ``--matcher``
   and ``--max-image-size``; :func:`auto_matcher` switches the presets' exhaustive matcher to
   sequential above :data:`AUTO_EXHAUSTIVE_MAX_IMAGES` images when no matcher was chosen.
-* **Steps.**  :func:`extract_features` (SIFT into ``database.db``), :func:`match_features`
+* **Steps.**  :func:`extract_features` (SIFT into ``database.db``; by camera group:
+  :func:`extract_features_by_camera`), :func:`match_features`
   (exhaustive, sequential or spatial), :func:`map_images` (incremental or global mapping into
   ``models/N``, a progress bar per model), :func:`undistort` (to PINHOLE).
 * **Models.**  :func:`pick_largest` keeps the model with most registered images and reports the
@@ -58,6 +59,23 @@ confs = {
     },
 }
 
+#: What the second pass changes over the preset when the first one leaves photos unregistered
+#: (:func:`second_pass_conf`; the photos also share one camera then where they agree, see
+#: :func:`.photos.camera_groups`): DSP-SIFT features with affine shapes, guided matching, and
+#: an incremental mapper that accepts smaller initial pairs and registers an image from fewer
+#: 2D-3D inliers.  What each part brings is measured in docs/BENCHMARKS.md, "SfM registration".
+SECOND_PASS = {
+    "features": {"domain_size_pooling": True, "estimate_affine_shape": True},
+    "matching": {"guided_matching": True},
+    "mapping": {"init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
+                "max_reg_trials": 5},
+}
+
+#: The incremental mapper's thresholds a preset's ``mapping`` may set (pycolmap's
+#: ``IncrementalPipelineOptions.mapper``; COLMAP's defaults where absent).
+MAPPER_THRESHOLDS = ("init_min_num_inliers", "init_max_error", "init_min_tri_angle", "abs_pose_min_num_inliers",
+                     "abs_pose_min_inlier_ratio", "abs_pose_max_error", "max_reg_trials")
+
 #: With the matcher left to the preset ("auto"), sets of more images than this are matched
 #: sequentially (each image with the next ``sequential_overlap`` in name order) instead of
 #: exhaustively: exhaustive matching grows with the square of the image count.  pycolmap 4.2.1's
@@ -96,6 +114,14 @@ def auto_matcher(cfg: dict, num_images: int, explicit: str | None) -> dict:
     return cfg
 
 
+def second_pass_conf(cfg: dict) -> dict:
+    """``cfg`` (a resolved preset) with :data:`SECOND_PASS`'s options over its sections."""
+    out = copy.deepcopy(cfg)
+    for section, options in SECOND_PASS.items():
+        out.setdefault(section, {}).update(options)
+    return out
+
+
 # --- COLMAP's log and errors -----------------------------------------------------------------------
 
 @contextlib.contextmanager
@@ -132,23 +158,53 @@ def reported_as(what: str):
 # --- the steps -------------------------------------------------------------------------------------
 
 def extract_features(database: Path, image_dir: Path, names: list[str], cfg: dict, camera_model: str,
-                     single_camera: bool, num_threads: int, camera_mode=None) -> None:
+                     single_camera: bool, num_threads: int, camera_mode=None, camera_params: str = "") -> None:
     """SIFT features of ``names`` into ``database`` (``cfg``: a preset's ``features``);
-    ``camera_mode`` (a pycolmap.CameraMode) overrides the one ``single_camera`` picks."""
+    ``camera_mode`` (a pycolmap.CameraMode) overrides the one ``single_camera`` picks;
+    ``camera_params`` (COLMAP's comma-separated parameters of ``camera_model``) fixes the
+    cameras' starting parameters, a focal-length prior."""
     pycolmap = import_pycolmap()
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
+    reader.camera_params = camera_params
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(cfg["max_image_size"])
     extraction.num_threads = int(num_threads)
     extraction.sift.max_num_features = int(cfg["max_num_features"])
     extraction.sift.domain_size_pooling = bool(cfg.get("domain_size_pooling", False))
+    extraction.sift.estimate_affine_shape = bool(cfg.get("estimate_affine_shape", False))
+    if "peak_threshold" in cfg:
+        extraction.sift.peak_threshold = float(cfg["peak_threshold"])
     mode = pycolmap.CameraMode.PER_FOLDER if single_camera else pycolmap.CameraMode.AUTO
     if camera_mode is not None:
         mode = camera_mode
     pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=mode,
                               reader_options=reader, extraction_options=extraction)
+
+
+def extract_features_by_camera(database: Path, image_dir: Path, groups, cfg: dict, camera_model: str,
+                               num_threads: int) -> None:
+    """:func:`extract_features` with the cameras of ``groups`` (:class:`.photos.CameraGroup`):
+    the photos of a group of several share one camera, and a group's ``focal`` (pixels) is its
+    camera's focal-length prior (else COLMAP's, 1.2 x the longer side).  The photos of
+    one-photo groups without a focal go in one call (one camera each), each other group in
+    one of its own."""
+    pycolmap = import_pycolmap()
+
+    plain = [g.names[0] for g in groups if len(g.names) == 1 and g.focal is None]
+    if plain:
+        extract_features(database, image_dir, plain, cfg, camera_model, False, num_threads,
+                         camera_mode=pycolmap.CameraMode.PER_IMAGE)
+    for g in groups:
+        if len(g.names) == 1 and g.focal is None:
+            continue
+        params = ""
+        if g.focal is not None:
+            w, h = g.size
+            params = pycolmap.Camera.create_from_model_name(0, camera_model, float(g.focal), w, h).params_to_string()
+        extract_features(database, image_dir, g.names, cfg, camera_model, False, num_threads,
+                         camera_mode=pycolmap.CameraMode.SINGLE, camera_params=params)
 
 
 def match_features(database: Path, cfg: dict, num_threads: int, spatial_pairing=None) -> None:
@@ -198,6 +254,11 @@ def map_images(database: Path, image_dir: Path, models_dir: Path, mapper: str, c
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = int(num_threads)
     options.random_seed = int(cfg.get("random_seed", -1))
+    for key in MAPPER_THRESHOLDS:
+        if key in cfg:
+            setattr(options.mapper, key, type(getattr(options.mapper, key))(cfg[key]))
+    if "init_num_trials" in cfg:
+        options.init_num_trials = int(cfg["init_num_trials"])
     bars: list = []
 
     def new_model():  # hloc's pattern: one bar per model, started by its initial pair

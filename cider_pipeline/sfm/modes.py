@@ -5,8 +5,9 @@ and ``inputs``: what the record compares) and how to make it (``reconstruct(run_
 which returns a :class:`Reconstructed`: a pinhole model and its images).  So the stage checks
 its record once and writes its workspace once, whatever the mode:
 
-* :func:`full_sfm`: the usable photos, SIFT features, matching, mapping, the largest model
-  undistorted to PINHOLE;
+* :func:`full_sfm`: the usable photos less duplicates, SIFT features, matching, mapping (a second pass with
+  stronger settings when the first leaves photos unregistered), the largest model undistorted
+  to PINHOLE;
 * :func:`with_known_cameras` (``--cameras``): calibrated cameras, points by triangulation;
 * :func:`import_colmap_model` (``--from-colmap``): an existing model, undistorted if needed.
 
@@ -24,11 +25,12 @@ from typing import Callable
 
 from ..io import colmap as colmap_io
 from ..utils import CiderError, file_fingerprint, import_pycolmap
-from .colmap_steps import (auto_matcher, extract_features, map_images, match_features, model_stats,
-                           pick_largest, reported_as, undistort, write_other_models)
+from .colmap_steps import (auto_matcher, extract_features_by_camera, map_images, match_features, model_stats,
+                           pick_largest, reported_as, second_pass_conf, undistort, write_other_models)
 from .known_cameras import (TRIANGULATION, camera_inputs, cameras_hash, load_known_cameras,
                             triangulate_known)
-from .photos import MIN_REGISTERED, check_single_camera, list_images, prepare_photos
+from .photos import (MIN_REGISTERED, NEAR_DUPLICATE_MAD, camera_groups, check_single_camera, list_images, prepare_photos,
+                     skip_duplicates)
 
 logger = logging.getLogger("cider")
 
@@ -46,6 +48,8 @@ class Reconstructed:
     move_images: bool = False  # the images are this run's own copies: moved into the workspace
     keep_intermediates: bool = True  # keep the run's database.db and models/ in OUT/sfm
     write_others: Callable[[Path], None] | None = None  # writes (or removes) OUT/other_models
+    passes: list[dict] | None = None  # full SfM: each pass's SfmPass.record
+    camera_groups: list[dict] | None = None  # full SfM: the kept pass's cameras (CameraGroup.record)
 
 
 @dataclass
@@ -70,57 +74,142 @@ def timed(times: dict, key: str):
 
 # --- full SfM --------------------------------------------------------------------------------------
 
+@dataclass
+class SfmPass:
+    """One pass of feature extraction, matching and mapping in its own folder."""
+
+    number: int  # 1: the preset's settings; 2: the stronger ones of .colmap_steps.SECOND_PASS
+    folder: Path  # holds database.db and models/N
+    recs: dict  # {N: pycolmap.Reconstruction}
+    in_db: set[str]  # the photos COLMAP read
+    unreadable: list[dict]  # the photos it could not read (name, reason)
+    cameras: list[dict]  # the photos' cameras (CameraGroup.record), as extraction made them
+    seconds: float
+
+    @property
+    def registered(self) -> int:
+        return max((r.num_reg_images() for r in self.recs.values()), default=0)
+
+    @property
+    def reprojection_error(self) -> float:
+        """Mean reprojection error of the largest model (inf without one)."""
+        if not self.recs:
+            return float("inf")
+        best = max(self.recs, key=lambda k: (self.recs[k].num_reg_images(), -k))  # as pick_largest
+        return float(self.recs[best].compute_mean_reprojection_error())
+
+    def record(self, kept: bool) -> dict:
+        """The pass as the summary's ``passes`` reports it."""
+        err = self.reprojection_error
+        return {"pass": self.number, "registered": self.registered, "images": len(self.in_db),
+                "mean_reprojection_error": None if err == float("inf") else round(err, 4),
+                "cameras": len(self.cameras), "shared_cameras": sum(c["images"] > 1 for c in self.cameras),
+                "focal_priors": sum(c["focal"] is not None for c in self.cameras),
+                "seconds": round(self.seconds, 3), "kept": kept}
+
+
 def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, camera_model: str,
              single_camera: bool, all_models: bool, num_threads: int, progress: bool,
-             num_sources: int, min_points_per_view: int) -> Mode:
+             num_sources: int, min_points_per_view: int, second_pass: bool = True) -> Mode:
     """SfM on the photos of ``image_dir`` with the resolved preset ``cfg`` (``matcher``: the
     one chosen explicitly, else None: see :func:`.colmap_steps.auto_matcher`).
 
-    Its run writes ``RUN/database.db`` and ``RUN/models/N``, keeps the model with most
-    registered images (an error below :data:`.photos.MIN_REGISTERED`) and undistorts it; the
-    other models are reported, and with ``all_models`` written as workspaces of their own.
+    Its run makes a first pass with ``cfg`` in ``RUN/pass1`` (``database.db``, ``models/N``);
+    when that leaves photos unregistered and ``second_pass`` is on, a second pass in
+    ``RUN/pass2`` with :func:`.colmap_steps.second_pass_conf` and one camera per group of
+    photos that agree (:func:`.photos.camera_groups`).  The pass whose largest model registers
+    more photos is kept (ties: the lower mean reprojection error; an error below
+    :data:`.photos.MIN_REGISTERED`), its database and models moved to ``RUN/``, its largest
+    model undistorted; its other models are reported, and with ``all_models`` written as
+    workspaces of their own.  The summary's ``passes`` reports each pass.
     """
     names, skipped = list_images(image_dir)
+    names, duplicates = skip_duplicates(image_dir, names)
+    skipped = skipped + duplicates
     cfg = auto_matcher(cfg, len(names), matcher)
+    strong = second_pass_conf(cfg)
     settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,
-                "single_camera": bool(single_camera)}
+                "single_camera": bool(single_camera), "second_pass": strong if second_pass else None,
+                "near_duplicate_mad": NEAR_DUPLICATE_MAD}
     if all_models:
         settings["all_models"] = True
 
     def reconstruct(run_dir: Path, times: dict) -> Reconstructed:
-        database = run_dir / "database.db"
         photos = run_dir / "photos"  # what COLMAP reads: upright 8-bit RGB, same names
         if single_camera:
             check_single_camera(image_dir, names)
         prepare_photos(image_dir, photos, names)
-        logger.info("sfm: extracting features from %d images", len(names))
-        with timed(times, "extract"), reported_as(f"{image_dir}: feature extraction"):
-            extract_features(database, photos, names, cfg["features"], camera_model, single_camera, num_threads)
-        in_db, unreadable = _images_read_by_colmap(database, image_dir, names)
-        logger.info("sfm: matching (%s)", cfg["matching"]["matcher"])
-        with timed(times, "match"), reported_as(f"{database}: feature matching"):
-            match_features(database, cfg["matching"], num_threads)
-        logger.info("sfm: %s mapping", mapper)
-        with timed(times, "map"), reported_as(f"{image_dir}: {mapper} mapping"):
-            recs = map_images(database, photos, run_dir / "models", mapper, cfg["mapping"],
-                              num_threads, len(in_db), progress)
+        first = _sfm_pass(1, run_dir / "pass1", image_dir, photos, names, cfg, mapper=mapper,
+                          camera_model=camera_model, cameras="single" if single_camera else "exif",
+                          num_threads=num_threads,
+                          progress=progress, times=times)
+        passes = [first]
+        if second_pass and first.registered < len(first.in_db):
+            logger.warning("sfm: %d of %d photos registered; a second pass with stronger settings "
+                           "(DSP-SIFT, guided matching, relaxed mapper, shared cameras)",
+                           first.registered, len(first.in_db))
+            passes.append(_sfm_pass(2, run_dir / "pass2", image_dir, photos, names, strong, mapper=mapper,
+                                    camera_model=camera_model,
+                                    cameras="single" if single_camera else "agree", num_threads=num_threads,
+                                    progress=progress, times=times))
+        kept = pick_pass(passes)
+        if len(passes) > 1:
+            logger.info("sfm: pass 1 registered %d, pass 2 %d; keeping pass %d", passes[0].registered,
+                        passes[1].registered, kept.number)
+        for name in ("database.db", "models"):
+            (kept.folder / name).rename(run_dir / name)
+        recs = kept.recs
         best, stats, others = _keep_largest(recs, image_dir, len(names))
-        unregistered = _unregistered(recs[best], names, in_db)
+        unregistered = _unregistered(recs[best], names, kept.in_db)
         with timed(times, "undistort"):
             model, paths = undistort(_model_dir(run_dir, recs, best), photos, run_dir / "undistorted", num_threads)
         return Reconstructed(
-            model, paths, stats, unregistered, skipped_images=unreadable, other_models=others,
-            move_images=True,
+            model, paths, stats, unregistered, skipped_images=kept.unreadable, other_models=others,
+            move_images=True, passes=[p.record(p is kept) for p in passes], camera_groups=kept.cameras,
             write_others=lambda out: write_other_models(
                 out, run_dir, recs if all_models else {}, others, photos, num_threads, num_sources,
                 min_points_per_view))
 
-    return Mode(settings, _image_inputs(image_dir, names), len(names) + len(skipped), reconstruct,
-                skipped_images=skipped)
+    inputs = _image_inputs(image_dir, names + [d["name"] for d in duplicates])  # a changed copy counts
+    return Mode(settings, inputs, len(names) + len(skipped), reconstruct, skipped_images=skipped)
 
 
-def _images_read_by_colmap(database: Path, image_dir: Path, names: list[str]) -> tuple[set[str], list[dict]]:
-    """The names in COLMAP's database, and a warned ``{'name', 'reason'}`` for each photo not in it."""
+def pick_pass(passes: list[SfmPass]) -> SfmPass:
+    """The pass whose largest model registers most photos; on ties the lower mean reprojection
+    error, then the earlier pass."""
+    return max(passes, key=lambda p: (p.registered, -p.reprojection_error, -p.number))
+
+
+def _sfm_pass(number: int, folder: Path, image_dir: Path, photos: Path, names: list[str], cfg: dict, *,
+              mapper: str, camera_model: str, cameras: str, num_threads: int, progress: bool,
+              times: dict) -> SfmPass:
+    """Features, matching and mapping of ``photos`` with ``cfg`` into ``folder``, the cameras
+    grouped as :func:`.photos.camera_groups` does with ``cameras``.  The steps' seconds go
+    into ``times`` (``extract``, ``match``, ``map``; ``extract_2`` ... for the second pass)."""
+    t0 = time.perf_counter()
+    folder.mkdir(parents=True)
+    database = folder / "database.db"
+    suffix = "" if number == 1 else f"_{number}"
+    groups = camera_groups(image_dir, photos, names, cameras)
+    logger.info("sfm: pass %d: extracting features from %d images (%d cameras)", number, len(names), len(groups))
+    with timed(times, "extract" + suffix), reported_as(f"{image_dir}: feature extraction"):
+        extract_features_by_camera(database, photos, groups, cfg["features"], camera_model, num_threads)
+    in_db, unreadable = _images_read_by_colmap(database, image_dir, names, warn=number == 1)
+    logger.info("sfm: pass %d: matching (%s)", number, cfg["matching"]["matcher"])
+    with timed(times, "match" + suffix), reported_as(f"{database}: feature matching"):
+        match_features(database, cfg["matching"], num_threads)
+    logger.info("sfm: pass %d: %s mapping", number, mapper)
+    with timed(times, "map" + suffix), reported_as(f"{image_dir}: {mapper} mapping"):
+        recs = map_images(database, photos, folder / "models", mapper, cfg["mapping"],
+                          num_threads, len(in_db), progress)
+    return SfmPass(number, folder, recs, in_db, unreadable, [g.record() for g in groups],
+                   time.perf_counter() - t0)
+
+
+def _images_read_by_colmap(database: Path, image_dir: Path, names: list[str], warn: bool = True
+                           ) -> tuple[set[str], list[dict]]:
+    """The names in COLMAP's database, and a ``{'name', 'reason'}`` for each photo not in it
+    (warned about with ``warn``)."""
     pycolmap = import_pycolmap()
 
     db = pycolmap.Database.open(database)
@@ -131,7 +220,8 @@ def _images_read_by_colmap(database: Path, image_dir: Path, names: list[str]) ->
     unreadable = []
     for s in names:
         if s not in in_db:
-            logger.warning("skipping %s: COLMAP could not read it", image_dir / s)
+            if warn:
+                logger.warning("skipping %s: COLMAP could not read it", image_dir / s)
             unreadable.append({"name": s, "reason": f"{image_dir / s}: COLMAP could not read it"})
     return in_db, unreadable
 

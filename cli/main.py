@@ -107,6 +107,9 @@ def sfm_options(f):
                           "cameras) and keep the pass that registers more."),
         click.option("--max-image-size", type=int, default=None,
                      help="Longest image side for feature extraction (default: the preset's)."),
+        click.option("--frames", type=int, default=None,
+                     help="PHOTOS is a video: take this many frames, spread evenly over the camera's motion "
+                          "(default: one per 1.5 % of the frame width of motion, at most 300)."),
         click.option("--num-threads", type=int, default=-1, show_default=True, help="Threads (-1: all cores)."),
         click.option("--from-colmap", type=click.Path(), default=None,
                      help="Start from this existing COLMAP sparse model (text or binary) instead of running SfM."),
@@ -190,8 +193,8 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
         photos, out, o["sfm_preset"], matcher=None if o["matcher"] == "auto" else o["matcher"],
         mapper=o["mapper"], camera_model=o["camera_model"], single_camera=o["single_camera"],
         max_image_size=o["max_image_size"], num_threads=o["num_threads"], from_colmap=o["from_colmap"],
-        cameras=o["cameras"], all_models=o["all_models"], second_pass=o.get("second_pass", True), overwrite=overwrite,
-        verbose=verbose, progress=progress)
+        cameras=o["cameras"], all_models=o["all_models"], second_pass=o.get("second_pass", True),
+        frames=o.get("frames"), overwrite=overwrite, verbose=verbose, progress=progress)
 
 
 def _run_depth(out, o, overwrite):
@@ -218,6 +221,10 @@ def _report_sfm(s):
         click.echo("sfm: up to date (skipped; --overwrite to redo)")
     click.echo(f"sfm: {s.get('registered', '?')} of {s.get('images', '?')} images registered, "
                f"{s.get('views', '?')} views with depth ranges")
+    video = s.get("video")
+    if video:
+        click.echo(f"  {len(video['frames'])} frames of {video['frames_read']} taken from {video['video']} "
+                   f"(in {s.get('image_dir')})")
     passes = s.get("passes") or []
     if len(passes) > 1:
         click.echo("  " + "; ".join(
@@ -282,13 +289,16 @@ def _report_fuse(s):
 @click.pass_context
 @handle_errors
 def sfm(ctx, photos, out, overwrite, **o):
-    """Camera poses from the photos in PHOTOS; writes the workspace OUT.
+    """Camera poses from the photos in PHOTOS (a folder, or a video file); writes the workspace OUT.
 
     Runs COLMAP (SIFT, matching, mapping), keeps the largest model (--all-models: the others
     too, in OUT/other_models/N), undistorts the images to PINHOLE, selects source views and
-    depth ranges, and writes COLMAP and MVSNet formats. Unreadable, tiny and duplicate photos
-    are skipped with a warning; rotated (EXIF), 16-bit, grayscale, palette and CMYK photos are
-    read upright as 8-bit RGB.
+    depth ranges, and writes COLMAP and MVSNet formats. Unreadable, tiny, byte-identical and
+    near-identical photos are skipped with a warning; rotated (EXIF), 16-bit, grayscale, palette
+    and CMYK photos are read upright as 8-bit RGB. Photos whose size and EXIF camera agree share
+    a camera with the EXIF focal length as prior. When photos stay unregistered, a second pass
+    with stronger settings runs (--no-second-pass: not). A video's frames are chosen by camera
+    motion and sharpness (--frames N), written to OUT/sfm/frames and matched sequentially.
     """
     with running(out):
         _report_sfm(_run_sfm(photos, out, o, overwrite, ctx.obj["verbose"]))
@@ -424,7 +434,8 @@ def adapt(out, preset, checkpoint, device, overwrite, **kw):
 @click.pass_context
 @handle_errors
 def reconstruct(ctx, photos, out, overwrite, **o):
-    """Everything: sfm, (adapt,) depth and fuse (and --mesh) from PHOTOS into the workspace OUT.
+    """Everything: sfm, (adapt,) depth and fuse (and --mesh) from PHOTOS (a folder, or a video
+    file) into the workspace OUT.
 
     Stages already done are skipped, so an interrupted run resumes where it stopped.
     """

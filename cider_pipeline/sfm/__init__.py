@@ -4,6 +4,8 @@
 (:mod:`.modes`), skip it if its record says the workspace is up to date, else run it and write
 the workspace, keep the intermediates, write the record.
 
+A video (:mod:`.video`) becomes its frames in ``OUT/sfm/frames`` first, then full SfM on them.
+
 The modes, each a function that reads its inputs, says what its result depends on, and makes
 a pinhole model with its images:
 
@@ -55,6 +57,7 @@ from ..workspace import IMAGES, SFM
 from .colmap_steps import colmap_log, confs, resolve_conf
 from .modes import Mode, Reconstructed, full_sfm, import_colmap_model, with_known_cameras
 from .photos import list_images, prepare_photos
+from .video import VIDEO_EXTENSIONS, extract_frames, is_video
 from .workspace_writer import (STAGE, replace_outputs, workspace_complete, workspace_files,
                                write_workspace_from_cameras)
 
@@ -72,7 +75,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
          single_camera: bool = False, max_image_size: int | None = None, num_threads: int = -1,
          from_colmap=None, min_points_per_view: int = 10, num_sources: int = 10,
          overwrite: bool = False, verbose: bool = False, progress: bool = True,
-         cameras=None, all_models: bool = False, second_pass: bool = True) -> dict:
+         cameras=None, all_models: bool = False, second_pass: bool = True,
+         frames: int | None = None) -> dict:
     """Run SfM on the photos of ``image_dir`` (or import ``from_colmap``) into the workspace ``out_dir``.
 
     ``conf`` is a preset of :data:`confs` (``matcher`` and ``max_image_size`` override it).
@@ -85,6 +89,10 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     camera centres) and triangulation with the poses and intrinsics held fixed
     (``OUT/sfm/database.db``, ``OUT/sfm/models/0``).  ``camera_model``, ``single_camera``
     and ``mapper`` do not apply then.
+
+    ``image_dir`` may be a video file (:data:`.video.VIDEO_EXTENSIONS`): its frames, chosen by
+    camera motion and sharpness (``frames``: how many), are written to ``OUT/sfm/frames`` and
+    taken as the photos, matched sequentially unless ``matcher`` says otherwise.
 
     Full SfM makes a second pass with stronger settings when the first leaves photos
     unregistered (``second_pass``; see :func:`.modes.full_sfm`) and keeps the pass that
@@ -102,7 +110,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     ``cameras`` without an image), ``passes`` (full SfM: each pass's number, ``registered``,
     ``images`` COLMAP read, ``mean_reprojection_error``, ``cameras``, ``shared_cameras``,
     ``focal_priors`` (cameras with an EXIF focal length), ``seconds`` and whether it was
-    ``kept``; None in the other modes), ``camera_groups`` (full SfM: the kept pass's cameras:
+    ``kept``; None in the other modes), ``video`` (when ``image_dir`` is a video: its frames'
+    record, see :func:`.video.extract_frames`; else None), ``camera_groups`` (full SfM: the kept pass's cameras:
     ``images``, ``size``, ``focal`` prior in pixels or None, ``focal_from``, the first
     ``names``).  With ``cameras``, ``registered`` counts the images that have
     a camera and ``unregistered`` lists those without one.
@@ -111,7 +120,12 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     t_start = time.perf_counter()
     image_dir, out = Path(image_dir), Path(out_dir)
     check_options(image_dir, out, from_colmap=from_colmap, cameras=cameras, mapper=mapper,
-                  camera_model=camera_model)
+                  camera_model=camera_model, frames=frames)
+    video = None
+    if is_video(image_dir):  # its frames are the photos, matched in time order
+        with stage.running(out):
+            image_dir, video = extract_frames(image_dir, out, max_frames=frames, progress=progress)
+        matcher = matcher or "sequential"
 
     t = time.perf_counter()
     if from_colmap is not None:
@@ -141,7 +155,7 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
                                   min_points_per_view=min_points_per_view)
         times["total"] = time.perf_counter() - t_start
         summary = summarise(image_dir, out, mode, result, views, times, from_colmap=from_colmap,
-                            cameras=cameras)
+                            cameras=cameras, video=video)
         run.write_record(settings=settings, settings_hash=settings_hash(settings), inputs=mode.inputs,
                          summary=summary, outputs=run.fingerprints(workspace_files(out, summary)))
     logger.info("sfm: %d of %d images registered, %d views accepted, %d points -> %s (%.1f s)",
@@ -152,13 +166,19 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
 
 # --- the steps of main -----------------------------------------------------------------------------
 
-def check_options(image_dir: Path, out: Path, *, from_colmap, cameras, mapper: str, camera_model: str) -> None:
+def check_options(image_dir: Path, out: Path, *, from_colmap, cameras, mapper: str, camera_model: str,
+                  frames: int | None = None) -> None:
     """One-line errors for options that contradict each other or that pycolmap does not know,
     before anything is read."""
     pycolmap = import_pycolmap()  # on use, and through import_pycolmap: see .colmap_steps
 
     if cameras is not None and from_colmap is not None:
         raise CiderError("give known cameras or a COLMAP model to import, not both")
+    if is_video(image_dir) and (cameras is not None or from_colmap is not None):
+        raise CiderError(f"{image_dir}: a video takes full SfM only (not --cameras or --from-colmap)")
+    if frames is not None and not is_video(image_dir):
+        raise CiderError(f"{image_dir}: --frames is for a video; this is not one "
+                         f"(video files: {', '.join(sorted(VIDEO_EXTENSIONS))})")
     if mapper not in MAPPERS:
         raise CiderError(f"unknown mapper '{mapper}' (choose one of {', '.join(MAPPERS)})")
     if mapper == "global" and not hasattr(pycolmap, "global_mapping"):
@@ -204,7 +224,7 @@ def write_results(out: Path, run_dir: Path, result: Reconstructed, times: dict, 
 
 
 def summarise(image_dir: Path, out: Path, mode: Mode, result: Reconstructed, views: dict, times: dict, *,
-              from_colmap, cameras) -> dict:
+              from_colmap, cameras, video=None) -> dict:
     """The stage's summary (see :func:`main`)."""
     return {
         "out_dir": str(out),
@@ -219,6 +239,7 @@ def summarise(image_dir: Path, out: Path, mode: Mode, result: Reconstructed, vie
         "model": result.stats,
         "other_models": result.other_models,
         "passes": result.passes,
+        "video": video,
         "camera_groups": result.camera_groups,
         "views": len(views["accepted"]),
         "view_names": views["view_names"],

@@ -51,7 +51,7 @@ def list_images(image_dir) -> tuple[list[str], list[dict]]:
     if not d.exists():
         raise CiderError(f"{d}: image folder does not exist")
     if not d.is_dir():
-        raise CiderError(f"{d}: not a folder (pass the folder that holds the photos)")
+        raise CiderError(f"{d}: not a folder or a video (pass the folder that holds the photos, or a video file)")
     entries = sorted(d.iterdir(), key=lambda q: q.name)
     subdirs = [q.name for q in entries if q.is_dir()]
     candidates = [q.name for q in entries if is_image_name(q.name) and not q.is_dir()]

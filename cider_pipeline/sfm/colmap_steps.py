@@ -71,6 +71,11 @@ SECOND_PASS = {
                 "max_reg_trials": 5},
 }
 
+#: SIFT options a preset's ``features`` may set (pycolmap's ``SiftExtractionOptions``; COLMAP's
+#: defaults where absent)
+SIFT_OPTIONS = ("peak_threshold", "edge_threshold", "first_octave", "num_octaves", "octave_resolution",
+                "max_num_orientations")
+
 #: The incremental mapper's thresholds a preset's ``mapping`` may set (pycolmap's
 #: ``IncrementalPipelineOptions.mapper``; COLMAP's defaults where absent).
 MAPPER_THRESHOLDS = ("init_min_num_inliers", "init_max_error", "init_min_tri_angle", "abs_pose_min_num_inliers",
@@ -174,8 +179,9 @@ def extract_features(database: Path, image_dir: Path, names: list[str], cfg: dic
     extraction.sift.max_num_features = int(cfg["max_num_features"])
     extraction.sift.domain_size_pooling = bool(cfg.get("domain_size_pooling", False))
     extraction.sift.estimate_affine_shape = bool(cfg.get("estimate_affine_shape", False))
-    if "peak_threshold" in cfg:
-        extraction.sift.peak_threshold = float(cfg["peak_threshold"])
+    for key in SIFT_OPTIONS:
+        if key in cfg:
+            setattr(extraction.sift, key, type(getattr(extraction.sift, key))(cfg[key]))
     mode = pycolmap.CameraMode.PER_FOLDER if single_camera else pycolmap.CameraMode.AUTO
     if camera_mode is not None:
         mode = camera_mode

@@ -103,8 +103,8 @@ def sfm_options(f):
         click.option("--single-camera", is_flag=True, help="All photos share one camera (same lens and size)."),
         click.option("--second-pass/--no-second-pass", default=True, show_default=True,
                      help="When the first SfM pass leaves photos unregistered, run a second one with "
-                          "stronger settings (DSP-SIFT, guided matching, a relaxed mapper, shared "
-                          "cameras) and keep the pass that registers more."),
+                          "stronger settings (DSP-SIFT with affine shapes, one camera per size and "
+                          "EXIF camera) and keep the pass that registers more."),
         click.option("--max-image-size", type=int, default=None,
                      help="Longest image side for feature extraction (default: the preset's)."),
         click.option("--frames", type=int, default=None,

@@ -61,14 +61,12 @@ confs = {
 
 #: What the second pass changes over the preset when the first one leaves photos unregistered
 #: (:func:`second_pass_conf`; the photos also share one camera then where they agree, see
-#: :func:`.photos.camera_groups`): DSP-SIFT features with affine shapes, guided matching, and
-#: an incremental mapper that accepts smaller initial pairs and registers an image from fewer
-#: 2D-3D inliers.  What each part brings is measured in docs/BENCHMARKS.md, "SfM registration".
+#: :func:`.photos.camera_groups`): DSP-SIFT features with affine shapes.  Guided matching and
+#: a relaxed mapper (smaller initial pairs, fewer 2D-3D inliers) registered no more photos on
+#: the shared sets, and with them the second pass built a wrong model of the dino
+#: (docs/BENCHMARKS.md, "SfM registration"); the preset's own ``matching`` and ``mapping`` stay.
 SECOND_PASS = {
     "features": {"domain_size_pooling": True, "estimate_affine_shape": True},
-    "matching": {"guided_matching": True},
-    "mapping": {"init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
-                "max_reg_trials": 5},
 }
 
 #: SIFT options a preset's ``features`` may set (pycolmap's ``SiftExtractionOptions``; COLMAP's

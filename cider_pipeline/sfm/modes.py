@@ -146,7 +146,7 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
         passes = [first]
         if second_pass and first.registered < len(first.in_db):
             logger.warning("sfm: %d of %d photos registered; a second pass with stronger settings "
-                           "(DSP-SIFT, guided matching, relaxed mapper, shared cameras)",
+                           "(DSP-SIFT with affine shapes, shared cameras)",
                            first.registered, len(first.in_db))
             passes.append(_sfm_pass(2, run_dir / "pass2", image_dir, photos, names, strong, mapper=mapper,
                                     camera_model=camera_model,

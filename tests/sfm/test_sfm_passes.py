@@ -21,14 +21,11 @@ def test_second_pass_conf_puts_its_options_over_the_preset_and_leaves_the_preset
     cfg = resolve_conf("default")
     strong = second_pass_conf(cfg)
     assert strong["features"]["domain_size_pooling"] and strong["features"]["estimate_affine_shape"]
-    assert strong["matching"]["guided_matching"]
-    for key, value in SECOND_PASS["mapping"].items():
-        assert strong["mapping"][key] == value
+    assert strong["mapping"] == cfg["mapping"] and strong["matching"] == cfg["matching"]
     # what the second pass does not set stays the preset's
     assert strong["features"]["max_image_size"] == cfg["features"]["max_image_size"]
     assert strong["matching"]["matcher"] == cfg["matching"]["matcher"]
-    assert not cfg["features"]["domain_size_pooling"] and not cfg["matching"]["guided_matching"]
-    assert "abs_pose_min_num_inliers" not in cfg["mapping"]
+    assert not cfg["features"]["domain_size_pooling"] and not cfg["features"].get("estimate_affine_shape")
 
 
 class FakeModel:

@@ -141,17 +141,15 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
         prepare_photos(image_dir, photos, names)
         first = _sfm_pass(1, run_dir / "pass1", image_dir, photos, names, cfg, mapper=mapper,
                           camera_model=camera_model, cameras="single" if single_camera else "exif",
-                          num_threads=num_threads,
-                          progress=progress, times=times)
+                          num_threads=num_threads, progress=progress, times=times)
         passes = [first]
         if second_pass and first.registered < len(first.in_db):
             logger.warning("sfm: %d of %d photos registered; a second pass with stronger settings "
                            "(DSP-SIFT with affine shapes, shared cameras)",
                            first.registered, len(first.in_db))
             passes.append(_sfm_pass(2, run_dir / "pass2", image_dir, photos, names, strong, mapper=mapper,
-                                    camera_model=camera_model,
-                                    cameras="single" if single_camera else "agree", num_threads=num_threads,
-                                    progress=progress, times=times))
+                                    camera_model=camera_model, cameras="single" if single_camera else "agree",
+                                    num_threads=num_threads, progress=progress, times=times))
         kept = pick_pass(passes)
         if len(passes) > 1:
             logger.info("sfm: pass 1 registered %d, pass 2 %d; keeping pass %d", passes[0].registered,

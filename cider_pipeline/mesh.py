@@ -26,7 +26,6 @@ and the settings, so a rerun with the same cloud and settings keeps it.
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +68,6 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
     ``num_vertices``, ``num_triangles``, ``num_points`` (of the cloud), ``time_s``,
     ``settings`` and ``skipped`` (True when an up-to-date mesh was kept).
     """
-    t0 = time.time()
     root = Path(workspace_dir)
     settings = resolve_settings(conf, {"depth": depth, "trim": trim, "max_triangles": max_triangles,
                                        "max_gap": max_gap}, format)
@@ -99,7 +97,7 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
         stage.write_record(settings=settings, inputs=stage.inputs, output=output.name,
                            outputs=stage.fingerprints([output]),
                            num_points=int(len(points)), num_vertices=len(mesh.vertices),
-                           num_triangles=len(mesh.triangles), time_s=round(time.time() - t0, 2))
+                           num_triangles=len(mesh.triangles))
         return {**_summary(root, stage.record), "skipped": False}
 
 
@@ -222,4 +220,5 @@ def write_mesh(path: Path, mesh) -> None:
 def _summary(root: Path, record: dict) -> dict:
     return {"output": str(root / record["output"]), "num_points": record.get("num_points"),
             "num_vertices": record.get("num_vertices"), "num_triangles": record.get("num_triangles"),
-            "time_s": record.get("time_s"), "settings": record.get("settings")}
+            "time_s": (record.get("run") or {}).get("time_s", record.get("time_s")),
+            "settings": record.get("settings")}

@@ -13,6 +13,13 @@ Each stage (sfm, depth, fuse, adapt, ...) does the same things around what it co
    or input redoes exactly what it affects, and a finished file damaged on disk since (truncated,
    zeroed, deleted, replaced by another) is found (:meth:`Stage.damaged`) and made again.
 
+While a stage holds the lock, :class:`Meter` measures its run: the wall time and the peak
+resident memory of the process.  Every record the stage writes keeps them in its ``run`` field
+(:data:`RUN_FIELDS`: what differs from one run to the next, never part of an "up to date"
+decision; :func:`without_run` leaves it out to compare two runs' records).  A record that
+would say nothing new apart from them is not written again, so ``run`` describes the run that
+made the result, not a later one that found it up to date.
+
 ``cider check OUT`` (:func:`damaged_outputs`) verifies every record's files without changing
 anything.
 
@@ -21,8 +28,13 @@ A stage module uses these and stays the story of its own work.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
+import resource
+import signal
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
@@ -61,13 +73,14 @@ def running(root, *, create: bool = True, command: str | None = None):
     pipeline that runs several stages), a stage's own ``running`` enters at once.  ``create``:
     make the folder if missing; with False a missing folder is not locked, and the stage
     reports it in its own words.
+
+    Each block, the re-entrant ones too, measures its own run (:class:`Meter`), which the
+    records written inside it keep (:meth:`Stage.write_record`).
     """
-    try:
-        key = (os.getpid(), str(Path(root).resolve()))
-    except OSError:
-        key = None
+    key = _key(root)
     if key is not None and key in _HELD:
-        yield _HELD[key]
+        with _metered(key):
+            yield _HELD[key]
         return
     with workspace_lock(root, create=create, command=command) as lock:
         if lock is None:  # nothing to lock (create=False and no folder)
@@ -75,13 +88,130 @@ def running(root, *, create: bool = True, command: str | None = None):
             return
         _HELD[key] = lock
         try:
-            yield lock
+            with _metered(key):
+                yield lock
         finally:
             _HELD.pop(key, None)
 
 
+def _key(root) -> tuple[int, str] | None:
+    try:
+        return (os.getpid(), str(Path(root).resolve()))
+    except OSError:
+        return None
+
+
 #: the workspaces whose lock this process holds through :func:`running`: (pid, folder) -> lock file
 _HELD: dict[tuple[int, str], Path] = {}
+
+
+# --- the run's time and peak memory ----------------------------------------------------------
+
+#: the record fields that describe one run rather than its result (:class:`Meter`'s reading):
+#: they differ from run to run and enter no "up to date" decision
+RUN_FIELDS = ("run",)
+
+
+def without_run(record: Mapping) -> dict:
+    """``record`` without its :data:`RUN_FIELDS`: what two runs of the same work agree on."""
+    return {k: v for k, v in record.items() if k not in RUN_FIELDS}
+
+
+class Meter:
+    """The wall time and the peak resident memory (RSS) of the process since it started.
+
+    A thread samples the RSS (``/proc/self/statm``) every ``interval`` seconds.  The kernel's
+    own high-water mark (``ru_maxrss``) is exact but covers the whole process: when it rose
+    while the meter ran, the process reached its peak within the meter's time, and that exact
+    figure is the peak; otherwise (an earlier stage of the same process went higher) the peak
+    is the largest sample.  The thread is born with SIGINT and SIGTERM blocked, so an interrupt
+    always lands in a thread that handles it.
+    """
+
+    def __init__(self, interval: float = 0.02):
+        self.interval = interval
+        self.t0 = time.perf_counter()
+        self.start_rss = _rss()
+        self._max_before = _max_rss()
+        self._peak = self.start_rss
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, name="cider-meter", daemon=True)
+        _born_without_interrupts(self._thread)
+
+    def _sample(self) -> None:
+        while not self._stop.wait(self.interval):
+            self._peak = max(self._peak, _rss())
+
+    def reading(self) -> dict:
+        """``{"time_s", "peak_rss_mib", "start_rss_mib"}`` so far."""
+        peak = self._peak = max(self._peak, _rss())
+        high = _max_rss()
+        if high is not None and self._max_before is not None and high > self._max_before:
+            peak = max(peak, high)
+        mib = 1 << 20
+        return {"time_s": round(time.perf_counter() - self.t0, 3), "peak_rss_mib": round(peak / mib, 1),
+                "start_rss_mib": round(self.start_rss / mib, 1)}
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def measured(root) -> dict | None:
+    """The reading of the innermost :func:`running` block of ``root`` in this process (None
+    outside one)."""
+    meters = _METERS.get(_key(root))
+    return meters[-1].reading() if meters else None
+
+
+#: the meters of the running blocks: (pid, folder) -> innermost last
+_METERS: dict[tuple[int, str], list[Meter]] = {}
+
+
+@contextlib.contextmanager
+def _metered(key):
+    meter = Meter()
+    _METERS.setdefault(key, []).append(meter)
+    try:
+        yield meter
+    finally:
+        meter.stop()
+        _METERS[key].pop()
+        if not _METERS[key]:
+            del _METERS[key]
+
+
+def _born_without_interrupts(thread: threading.Thread) -> None:
+    """Start ``thread`` with SIGINT and SIGTERM blocked in it (a thread inherits the mask of
+    the thread that starts it): the process's interrupts go to the threads that handle them."""
+    if not hasattr(signal, "pthread_sigmask"):
+        thread.start()
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        thread.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+def _rss() -> int:
+    """The process's resident memory now, in bytes (0 where ``/proc`` is missing)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[1]) * _PAGE
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _max_rss() -> int | None:
+    """The process's resident high-water mark in bytes (``ru_maxrss``: KiB on Linux), or None."""
+    try:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    except (OSError, ValueError):
+        return None
 
 
 @dataclass
@@ -120,6 +250,8 @@ class Stage:
         if self.overwrite or not self.record:
             return None
         expect = expect or {"settings": self.settings, "inputs": self.inputs}
+        if set(expect) & set(RUN_FIELDS):
+            raise ValueError(f"{self.name}: a run's time or memory ({', '.join(RUN_FIELDS)}) decides nothing")
         if any(self.record.get(k) != v for k, v in expect.items()):
             return None
         if not all(Path(p).exists() for p in outputs):
@@ -130,10 +262,19 @@ class Stage:
         return self.record
 
     def write_record(self, **content) -> None:
-        """Write ``OUT/records/NAME.json``: the stage, cider's version and ``content``."""
+        """Write ``OUT/records/NAME.json``: the stage, cider's version, ``content`` and, inside a
+        :func:`running` block, the run's time and peak memory so far (``run``, :class:`Meter`).
+
+        Not written when the record on disk says the same apart from ``run`` (a rerun that found
+        everything up to date keeps the figures of the run that did the work)."""
         record = {"stage": self.name, "version": __version__, **content}
+        if self.record and without_run(self.record) == without_run(_as_json(record)):
+            return
+        run = measured(self.root)
+        if run is not None:
+            record["run"] = run
         ws.write_record(self.root, self.name, record)
-        self._record = record
+        self._record = _as_json(record)
 
     # --- stages whose result is one item at a time (depth: a view) ---------------------------
 
@@ -162,6 +303,11 @@ class Stage:
         for b in bad:
             logger.warning("%s: %s is damaged; it is made again", self.name, b)
         return bad
+
+
+def _as_json(record: dict) -> dict:
+    """``record`` as it reads back from its JSON file (tuples as lists, keys as strings)."""
+    return json.loads(json.dumps(record))
 
 
 def relative(root: Path, path) -> str:

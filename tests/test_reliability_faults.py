@@ -25,6 +25,7 @@ from cider_pipeline.io.images import write_image
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.lock import LOCK_NAME
 from cider_pipeline.sfm import workspace_writer
+from cider_pipeline.stage import without_run
 from cider_pipeline.utils import atomic_path
 from cider_pipeline.views import select_sources
 
@@ -117,8 +118,9 @@ def test_killed_depth_run_resumes_to_the_same_result(reference, tmp_path, sig, c
     assert set(after) == set(expected) and temporary_files(ws) == []
     differing = sorted(k for k in after if after[k] != expected[k] and not k.startswith("records/"))
     for k in (k for k in after if k.startswith("records/") and after[k] != expected[k]):
-        # the records say the same (which views are done, under which settings) in another order
-        assert json.loads((ws / k).read_text()) == json.loads((ref_ws / k).read_text()), k
+        # the records say the same (which views are done, under which settings) in another order,
+        # apart from the figures of the run that wrote them (stage.RUN_FIELDS: its time and memory)
+        assert without_run(json.loads((ws / k).read_text())) == without_run(json.loads((ref_ws / k).read_text())), k
     for k in differing:
         assert finished.get(k) == after[k], f"{k} differs from the uninterrupted run's and was written on resume"
         if k.endswith(".pfm"):

@@ -1,8 +1,10 @@
 """The stage runner: presets with overrides, the re-entrant lock, records, and damaged outputs."""
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -130,3 +132,83 @@ def test_damaged_outputs_of_a_folder_without_records_is_a_one_line_error(tmp_pat
         st.damaged_outputs(tmp_path)
     with pytest.raises(CiderError, match="does not exist"):
         st.damaged_outputs(tmp_path / "none")
+
+
+# --- the run's time and peak memory (stage.Meter) ----------------------------------------------
+
+MIB = 1 << 20
+
+
+def _touched(mib: int):
+    """A block of ``mib`` MiB whose pages are all written (resident)."""
+    block = bytearray(mib * MIB)
+    block[::4096] = b"\1" * len(block[::4096])
+    return block
+
+
+def test_a_record_written_while_running_keeps_the_time_and_peak_memory_of_the_run(tmp_path):
+    with st.running(tmp_path):
+        stage = st.Stage(tmp_path, "demo", {"a": 1})
+        block = _touched(200)
+        stage.write_record(settings=stage.settings, step=1)  # the block is resident now
+        first = st.ws.read_record(tmp_path, "demo")["run"]
+        del block
+        stage.write_record(settings=stage.settings, step=2)
+        second = st.ws.read_record(tmp_path, "demo")["run"]
+    assert first["peak_rss_mib"] >= first["start_rss_mib"] + 190
+    assert second["peak_rss_mib"] >= first["peak_rss_mib"]  # freed since: the peak stays
+    assert second["time_s"] >= first["time_s"] > 0
+    st.Stage(tmp_path, "other").write_record(step=1)  # outside a running block: nothing measured
+    assert "run" not in st.ws.read_record(tmp_path, "other")
+
+
+def test_the_sampler_sees_a_peak_between_two_records(tmp_path):
+    with st.running(tmp_path):
+        meter = st._METERS[st._key(tmp_path)][-1]
+        block = _touched(200)
+        deadline = time.time() + 30  # (a deadline for a busy machine, not a timing)
+        while meter._peak < meter.start_rss + 190 * MIB and time.time() < deadline:
+            time.sleep(0.01)
+        del block
+        st.Stage(tmp_path, "demo").write_record(step=1)
+    run = st.ws.read_record(tmp_path, "demo")["run"]
+    assert run["peak_rss_mib"] >= run["start_rss_mib"] + 190
+
+
+def test_each_nested_running_block_measures_its_own_run(tmp_path):
+    with st.running(tmp_path):  # a pipeline holding the workspace; its stages inside
+        block = _touched(150)
+        outer = st.measured(tmp_path)
+        with st.running(tmp_path):
+            inner = st.measured(tmp_path)
+            st.Stage(tmp_path, "demo").write_record(step=1)
+        assert st.measured(tmp_path)["start_rss_mib"] == outer["start_rss_mib"]  # the outer one again
+        del block
+    assert st.measured(tmp_path) is None
+    run = st.ws.read_record(tmp_path, "demo")["run"]
+    assert run["start_rss_mib"] == inner["start_rss_mib"] >= outer["start_rss_mib"] + 140
+
+
+def test_the_meter_thread_never_takes_an_interrupt(tmp_path):
+    with st.running(tmp_path):
+        meter = st._METERS[st._key(tmp_path)][-1]
+        status = open(f"/proc/self/task/{meter._thread.native_id}/status").read()
+    blocked = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigBlk")), 16)
+    assert blocked & (1 << (signal.SIGINT - 1)) and blocked & (1 << (signal.SIGTERM - 1))
+    assert not meter._thread.is_alive()  # stopped with its block
+
+
+def test_the_run_decides_nothing_and_a_rerun_that_changes_nothing_keeps_it(tmp_path):
+    with st.running(tmp_path):
+        st.Stage(tmp_path, "demo", {"a": 1}, {"x": "1"}).write_record(settings={"a": 1}, inputs={"x": "1"})
+    record = st.ws.read_record(tmp_path, "demo")
+    record["run"] = {"time_s": 1234.0, "peak_rss_mib": 1.0, "start_rss_mib": 1.0}  # another run's figures
+    st.ws.write_record(tmp_path, "demo", record)
+    with st.running(tmp_path):
+        stage = st.Stage(tmp_path, "demo", {"a": 1}, {"x": "1"})
+        assert stage.up_to_date() == record
+        stage.write_record(settings={"a": 1}, inputs={"x": "1"})  # says nothing new: not rewritten
+    assert st.ws.read_record(tmp_path, "demo") == record
+    assert st.without_run(record) == {k: v for k, v in record.items() if k != "run"}
+    with pytest.raises(ValueError, match="decides nothing"):
+        st.Stage(tmp_path, "demo").up_to_date(run=record["run"])

@@ -3,9 +3,9 @@
 :func:`main` is a short chain: read what the workspace says (:mod:`.collect`), draw its
 pictures (:mod:`.render`: thumbnails, the cloud from two or three of the views' cameras, the
 cameras and sparse points from above) and write the page (:mod:`.html`).  The report is
-cheap, so it is written anew on every run (atomically, under the workspace lock); a
-workspace after any stage (sfm only, say) gets a report whose later sections say the stage
-has not run.
+cheap, so it is written anew on every run (atomically, under the workspace lock) and recorded
+in ``OUT/records/report.json`` (its time, peak memory and fingerprint); a workspace after any
+stage (sfm only, say) gets a report whose later sections say the stage has not run.
 """
 from __future__ import annotations
 
@@ -16,10 +16,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..io.images import read_image
-from ..stage import running
+from ..stage import Stage, measured, running
 from ..utils import CiderError, atomic_write_text
 from . import html
-from .collect import Facts, ViewFacts, collect
+from .collect import Facts, StageFacts, ViewFacts, collect
 from .render import render_camera, render_points, thumbnail, top_view
 
 logger = logging.getLogger("cider")
@@ -43,13 +43,24 @@ def main(workspace_dir, *, output=None, progress: bool = True) -> dict:
     with running(root, create=False):
         facts = collect(root)
         pictures = draw(facts, progress)
+        facts.stages = [s for s in facts.stages if s.name != "report"] + [this_run(root)]
         text = html.page(facts, pictures)
         atomic_write_text(output, text)
+        stage = Stage(root, "report")
+        stage.write_record(output=str(output.resolve()), outputs=stage.fingerprints([output]))
     size = output.stat().st_size
     logger.debug("report: %s (%.1f MB, %d views)", output, size / 1e6, len(facts.views))
     return {"output": str(output), "bytes": size, "views": len(facts.views),
             "sections": [s.name for s in facts.stages], "warnings": len(facts.warnings),
             "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def this_run(root: Path) -> StageFacts:
+    """The report's own row of the stage table: this run so far (its record is written after
+    the page)."""
+    run = measured(root) or {}
+    return StageFacts("report", run.get("time_s"), {}, peak_mib=run.get("peak_rss_mib"),
+                      start_mib=run.get("start_rss_mib"))
 
 
 def draw(facts: Facts, progress: bool = True) -> dict:

@@ -25,7 +25,7 @@ from ..views import MIN_RELATIVE_SCORE, select_sources
 logger = logging.getLogger("cider")
 
 #: the stages in the order a run does them; records of other stages follow in name order
-STAGE_ORDER = ("sfm", "adapt", "depth", "fuse", "mesh")
+STAGE_ORDER = ("sfm", "adapt", "depth", "fuse", "mesh", "report")
 MESH = "mesh.ply"
 CONFIDENT = 0.8  # the share of pixels at least this confident (fusion's default threshold)
 PAIR_SOURCES = 4  # before depth has run, a view's sources are pair.txt's best this many (depth's default)
@@ -51,6 +51,8 @@ class StageFacts:
     seconds: float | None
     settings: dict
     times: dict = field(default_factory=dict)  # the stage's own steps (sfm: extract, match, ...)
+    peak_mib: float | None = None  # the process's peak resident memory while the stage ran
+    start_mib: float | None = None  # ... and when it started (a pipeline's earlier stages)
 
 
 @dataclass
@@ -111,11 +113,16 @@ def stage_facts(records: dict[str, dict]) -> list[StageFacts]:
         summary = r.get("summary") if isinstance(r.get("summary"), dict) else {}
         result = r.get("result") if isinstance(r.get("result"), dict) else {}
         times = summary.get("stage_times") if isinstance(summary.get("stage_times"), dict) else {}
-        seconds = times.get("total", summary.get("time_s", result.get("seconds", r.get("time_s"))))
+        run = r.get("run") if isinstance(r.get("run"), dict) else {}  # stage.Meter's reading
+        seconds = run.get("time_s", times.get("total", summary.get("time_s", result.get("seconds", r.get("time_s")))))
         steps = {k: v for k, v in times.items() if k != "total"}
-        out.append(StageFacts(name, None if seconds is None else float(seconds),
-                              r.get("settings") or summary.get("settings") or {}, steps))
+        out.append(StageFacts(name, _number(seconds), r.get("settings") or summary.get("settings") or {}, steps,
+                              _number(run.get("peak_rss_mib")), _number(run.get("start_rss_mib"))))
     return out
+
+
+def _number(x) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
 
 
 def read_sparse(root: Path, problems: list[str]) -> SparseModel | None:

@@ -193,7 +193,13 @@ def stages(stages_: list[StageFacts]) -> str:
     for s in stages_:
         steps = ", ".join(f"{k} {v:.1f} s" for k, v in s.times.items())
         settings = json.dumps(s.settings, indent=1, sort_keys=True, default=str)
+        start = f"<br><span class=\"muted\">from {num(s.start_mib, '{:,.0f}')}</span>" if s.start_mib else ""
         rows.append(f"<tr><td>{esc(s.name)}</td><td class=\"n\">{num(s.seconds, '{:.1f} s')}</td>"
+                    f"<td class=\"n\">{num(s.peak_mib, '{:,.0f} MiB')}{start}</td>"
                     f"<td>{esc(steps) or '-'}</td><td><pre>{esc(settings)}</pre></td></tr>")
-    return (f"{''.join(out)}<table><tr><th>stage</th><th>time</th><th>steps</th><th>settings</th></tr>"
-            f"{''.join(rows)}</table><p class=\"muted\">A time of '-': the stage's record does not keep it.</p>")
+    return (f"{''.join(out)}<table><tr><th>stage</th><th>time</th><th>peak memory</th><th>steps</th>"
+            f"<th>settings</th></tr>{''.join(rows)}</table>"
+            "<p class=\"muted\">Time and peak memory of the run that made each stage's result: the process's "
+            "peak resident memory while the stage ran (and, below it, what the process held when the stage "
+            "started: a pipeline runs its stages in one process). The report's own row is this page's run up to "
+            "its writing. '-': the record does not keep it.</p>")

@@ -1,4 +1,5 @@
 """cider mesh: analytic surfaces sampled into a fused.ply, meshed and measured against the closed form."""
+import json
 import shutil
 
 import numpy as np
@@ -118,10 +119,13 @@ def test_cli_mesh_resumes_and_overwrite_redoes_it(tmp_path):
     assert code == 0 and "written to" in out and "up to date" not in out, out
     assert not (root / ".mesh.abcd1234.tmp.ply").exists()
     first, mtime = (root / "mesh.ply").read_bytes(), (root / "mesh.ply").stat().st_mtime_ns
-    assert (root / "records" / "mesh.json").exists()
+    record = (root / "records" / "mesh.json").read_text()
+    run_ = json.loads(record)["run"]  # the run's time and peak memory (stage.Meter)
+    assert run_["time_s"] > 0 and run_["peak_rss_mib"] >= run_["start_rss_mib"] > 0
     code, out = run("mesh", root, "--depth", DEPTH)
     assert code == 0 and "up to date" in out, out
     assert (root / "mesh.ply").stat().st_mtime_ns == mtime
+    assert (root / "records" / "mesh.json").read_text() == record  # the figures of the run that made it
     code, out = run("mesh", root, "--depth", DEPTH, "--overwrite")
     assert code == 0 and "up to date" not in out, out
     assert (root / "mesh.ply").stat().st_mtime_ns != mtime

@@ -75,8 +75,20 @@ def test_depth_and_fusion_facts_equal_the_records(workspaces):
         assert v.sources == [views[i].name for i in used]
     stages = {st.name: st for st in f.stages}
     assert list(stages) == ["depth", "fuse"]
-    assert stages["fuse"].seconds == fuse_rec["summary"]["time_s"]
-    assert stages["depth"].seconds is None and stages["depth"].settings == s
+    for name, rec in (("depth", depth_rec), ("fuse", fuse_rec)):  # the run's time and peak (stage.Meter)
+        assert stages[name].seconds == rec["run"]["time_s"] > 0
+        assert stages[name].peak_mib == rec["run"]["peak_rss_mib"] >= stages[name].start_mib > 0
+    assert stages["depth"].settings == s
+
+
+def test_a_record_without_a_run_shows_no_time_or_memory(workspaces, tmp_path):
+    root = tmp_path / "ws"
+    shutil.copytree(workspaces[1], root)
+    record = workspace.read_record(root, "depth")
+    del record["run"]  # a record of an older cider
+    workspace.write_record(root, "depth", record)
+    depth = {st.name: st for st in collect(root).stages}["depth"]
+    assert depth.seconds is None and depth.peak_mib is None and depth.start_mib is None
 
 
 def test_the_sfm_record_gives_inputs_and_warnings(workspaces, tmp_path):

@@ -69,6 +69,18 @@ def test_the_report_shows_the_records(reconstructed):
         assert f"<td>{stage}</td>" in page
 
 
+def test_every_stage_records_its_time_and_peak_memory_and_the_report_shows_them(reconstructed):
+    out, _ = reconstructed
+    page = (out / "report.html").read_text()
+    for stage in ("sfm", "depth", "fuse", "report"):  # each its own run, in one process
+        run_ = workspace.read_record(out, stage)["run"]
+        assert run_["time_s"] > 0 and run_["peak_rss_mib"] >= run_["start_rss_mib"] > 0, stage
+        if stage != "report":  # (the page shows its own run up to its writing, before its record)
+            assert (f'<td>{stage}</td><td class="n">{run_["time_s"]:.1f} s</td>'
+                    f'<td class="n">{run_["peak_rss_mib"]:,.0f} MiB') in page, stage
+    assert re.search(r'<td>report</td><td class="n">[\d.]+ s</td><td class="n">[\d,]+ MiB', page)
+
+
 def test_the_report_is_self_contained_and_its_images_decode(reconstructed):
     out, _ = reconstructed
     page = (out / "report.html").read_text()

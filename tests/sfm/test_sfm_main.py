@@ -71,7 +71,7 @@ def test_from_colmap_pinhole_resume_and_rerun(tmp_path):
         np.testing.assert_allclose(v.camera.t, c.t, atol=1e-9)
         assert v.image_path.read_bytes() == (tmp_path / "photos" / c.name).read_bytes()
     record = workspace.read_record(out, "sfm")
-    assert set(record) == {"stage", "version", "settings", "settings_hash", "inputs", "summary", "outputs"}
+    assert set(record) == {"stage", "version", "settings", "settings_hash", "inputs", "summary", "outputs", "run"}
     assert record["stage"] == "sfm" and record["settings_hash"] == settings_hash(record["settings"])
     assert record["settings"] == {"mode": "colmap", "min_points_per_view": 10, "num_sources": 10}
     assert "img00.png" in record["inputs"] and "model/images.bin" in record["inputs"]

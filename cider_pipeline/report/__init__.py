@@ -1,8 +1,8 @@
 """`cider report`: one self-contained page ``OUT/report.html`` that shows what a run did.
 
 :func:`main` is a short chain: read what the workspace says (:mod:`.collect`), draw its
-pictures (:mod:`.render`: thumbnails, the cloud from two or three of the views' cameras, the
-cameras and sparse points from above) and write the page (:mod:`.html`).  The report is
+pictures (:mod:`.render`: thumbnails, the cloud and the mesh from two or three of the views'
+cameras, the cameras and sparse points from above) and write the page (:mod:`.html`).  The report is
 cheap, so it is written anew on every run (atomically, under the workspace lock) and recorded
 in ``OUT/records/report.json`` (its time, peak memory and fingerprint); a workspace after any
 stage (sfm only, say) gets a report whose later sections say the stage has not run.
@@ -20,7 +20,7 @@ from ..stage import Stage, measured, running
 from ..utils import CiderError, atomic_write_text
 from . import html
 from .collect import Facts, StageFacts, ViewFacts, collect
-from .render import render_camera, render_points, thumbnail, top_view
+from .render import render_camera, render_mesh, render_points, thumbnail, top_view
 
 logger = logging.getLogger("cider")
 
@@ -71,11 +71,18 @@ def draw(facts: Facts, progress: bool = True) -> dict:
     if facts.views:
         pictures["top"] = html.data_uri(top_view([v.camera for v in facts.views], facts.sparse_points,
                                                  facts.sparse_colors, size=RENDER))
-    for key, cloud in (("renders", facts.cloud), ("mesh", facts.mesh)):
-        if cloud is not None and len(cloud[0]):
-            for v in render_views(facts.views):
-                image = render_points(render_camera(v.camera, RENDER), *cloud, radius=splat_radius(v))
-                pictures[key].append((f"seen from view {v.index} ({v.name})", html.data_uri(image)))
+    for v in render_views(facts.views):
+        caption = f"seen from view {v.index} ({v.name})"
+        camera = render_camera(v.camera, RENDER)
+        if facts.cloud is not None and len(facts.cloud[0]):
+            image = render_points(camera, *facts.cloud, radius=splat_radius(v))
+            pictures["renders"].append((caption, html.data_uri(image)))
+        if facts.mesh is not None and len(facts.mesh[0]):
+            if facts.mesh_faces is not None:  # its triangles
+                image = render_mesh(camera, facts.mesh[0], facts.mesh_faces, facts.mesh[1])
+            else:  # a mesh file whose faces cannot be read: its vertices
+                image = render_points(camera, *facts.mesh, radius=splat_radius(v))
+            pictures["mesh"].append((caption, html.data_uri(image)))
     return pictures
 
 

@@ -72,6 +72,7 @@ class Facts:
     sparse_colors: np.ndarray | None = None
     cloud: tuple[np.ndarray, np.ndarray] | None = None  # fused.ply: points, colours
     mesh: tuple[np.ndarray, np.ndarray] | None = None  # mesh.ply's vertices, colours
+    mesh_faces: np.ndarray | None = None  # its triangles (T, 3); None when it has none that can be read
     mesh_triangles: int | None = None  # what the mesh record says
 
 
@@ -91,7 +92,9 @@ def collect(root) -> Facts:
     if model is not None:
         facts.sparse_points, facts.sparse_colors = model.points, model.colors
     facts.cloud = read_cloud(root / ws.FUSED) if facts.fusion else None
-    facts.mesh = read_cloud(root / MESH) if (root / MESH).is_file() else None
+    if (root / MESH).is_file():  # drawn as triangles; a PLY of another layout as its vertices
+        mesh = read_mesh(root / MESH)
+        facts.mesh, facts.mesh_faces = ((mesh[0], mesh[1]), mesh[2]) if mesh else (read_cloud(root / MESH), None)
     facts.mesh_triangles = (records.get("mesh") or {}).get("num_triangles")
     facts.warnings = warnings(facts, records) + facts.warnings
     return facts
@@ -249,6 +252,59 @@ def read_own_ply(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     if len(data) != count:
         return None
     return data["xyz"].copy(), data["rgb"].copy()
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
+              "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+              "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(vertices (N, 3), colours (N, 3) uint8, triangles (T, 3)) of a binary little-endian PLY
+    with a ``vertex`` element of scalar properties (x, y, z, and red, green, blue as uchar)
+    followed by a ``face`` element of one list (what open3d and :mod:`cider_pipeline.mesh`
+    write), read with numpy; None for any other PLY, or faces that are not all triangles."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return None
+    lines = [ln.split() for ln in head[:end].decode("ascii", "replace").splitlines()[1:]]
+    lines = [ln for ln in lines if ln and ln[0] not in ("comment", "obj_info")]
+    if not lines or lines[0] != ["format", "binary_little_endian", "1.0"]:
+        return None
+    elements = []  # [name, count, [property fields]]
+    for ln in lines[1:]:
+        if ln[0] == "element" and len(ln) == 3 and ln[2].isdigit():
+            elements.append([ln[1], int(ln[2]), []])
+        elif ln[0] == "property" and elements:
+            elements[-1][2].append(ln[1:])
+        else:
+            return None
+    if [e[0] for e in elements[:2]] != ["vertex", "face"]:
+        return None
+    (_, num_vertices, vprops), (_, num_faces, fprops) = elements[:2]
+    if any(len(q) != 2 or q[0] not in _PLY_TYPES for q in vprops) or len(fprops) != 1 or len(fprops[0]) != 4 \
+            or fprops[0][0] != "list" or fprops[0][1] not in _PLY_TYPES or fprops[0][2] not in _PLY_TYPES:
+        return None
+    names = [name for _, name in vprops]
+    if not {"x", "y", "z"} <= set(names) or len(set(names)) != len(names):
+        return None
+    vertex = np.dtype([(name, _PLY_TYPES[t]) for t, name in vprops])
+    face = np.dtype([("n", _PLY_TYPES[fprops[0][1]]), ("index", _PLY_TYPES[fprops[0][2]], 3)])
+    start = end + len(b"end_header\n")
+    v = np.fromfile(path, dtype=vertex, count=num_vertices, offset=start)
+    faces = np.fromfile(path, dtype=face, count=num_faces, offset=start + num_vertices * vertex.itemsize)
+    if len(v) != num_vertices or len(faces) != num_faces or (faces["n"] != 3).any():
+        return None
+    triangles = faces["index"].astype(np.int64)
+    if len(triangles) and (triangles.min() < 0 or triangles.max() >= num_vertices):
+        return None
+    vertices = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    rgb = ("red", "green", "blue")
+    colors = (np.stack([v[c] for c in rgb], axis=1) if all(vertex[c] == np.uint8 for c in rgb if c in names)
+              and set(rgb) <= set(names) else np.full((num_vertices, 3), 180, np.uint8))
+    return vertices, colors, triangles
 
 
 def warnings(facts: Facts, records: dict[str, dict]) -> list[str]:

@@ -179,7 +179,8 @@ def mesh(f: Facts, renders: list) -> str:
     if f.mesh is None:
         return ""
     triangles = f", {f.mesh_triangles:,} triangles" if isinstance(f.mesh_triangles, int) else ""
-    out = [f"<h2>Mesh</h2><p>mesh.ply: {len(f.mesh[0]):,} vertices{triangles} (drawn as points).</p>"]
+    drawn = "" if f.mesh_faces is not None else " (drawn as points: its faces could not be read)"
+    out = [f"<h2>Mesh</h2><p>mesh.ply: {len(f.mesh[0]):,} vertices{triangles}{drawn}.</p>"]
     if renders:
         out.append("<div class=\"pics\">" + "".join(figure(uri, cap) for cap, uri in renders) + "</div>")
     return "".join(out)

@@ -3,13 +3,15 @@ import json
 import shutil
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from cider_pipeline import workspace
 from cider_pipeline.io.colmap import read_model
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.io.ply import read_ply
-from cider_pipeline.report.collect import CONFIDENT, PAIR_SOURCES, collect, read_own_ply
+from cider_pipeline.io.ply import write_ply
+from cider_pipeline.report.collect import CONFIDENT, PAIR_SOURCES, collect, read_mesh, read_own_ply
 from cider_pipeline.utils import CiderError
 from cider_pipeline.views import select_sources
 
@@ -141,3 +143,21 @@ def test_clouds_are_read_in_cider_s_layout_and_a_mesh_through_open3d(workspaces,
     mesh = collect(ws).mesh
     assert np.allclose(mesh[0], [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
     assert mesh[1].tolist() == [[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]]
+
+
+def test_read_mesh_reads_what_open3d_writes_and_refuses_other_faces(tmp_path):
+    box = o3d.geometry.TriangleMesh.create_box(1.0, 2.0, 3.0)
+    box.vertex_colors = o3d.utility.Vector3dVector(np.linspace(0, 1, 24).reshape(8, 3))
+    o3d.io.write_triangle_mesh(str(tmp_path / "m.ply"), box, write_ascii=False, write_vertex_normals=True,
+                               write_vertex_colors=True)
+    vertices, colors, triangles = read_mesh(tmp_path / "m.ply")
+    again = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
+    assert np.array_equal(vertices, np.asarray(again.vertices)) and np.array_equal(triangles, np.asarray(again.triangles))
+    assert np.array_equal(colors, np.round(np.asarray(again.vertex_colors) * 255).astype(np.uint8))
+    quads = ("ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+             "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    quads += np.zeros(12, "<f4").tobytes() + bytes([4]) + np.arange(4, dtype="<i4").tobytes()
+    (tmp_path / "q.ply").write_bytes(quads)
+    assert read_mesh(tmp_path / "q.ply") is None  # a quad: not triangles
+    write_ply(tmp_path / "cloud.ply", np.zeros((3, 3)), np.zeros((3, 3), np.uint8))
+    assert read_mesh(tmp_path / "cloud.ply") is None  # no faces

@@ -8,6 +8,7 @@ import subprocess
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 
 from cider_pipeline import workspace
@@ -151,17 +152,36 @@ def test_a_killed_report_write_leaves_nothing_the_next_run_keeps(tmp_path):
 
 def test_a_mesh_beside_the_cloud_gets_its_own_renders(tmp_path):
     ws = noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
-    rng = np.random.default_rng(2)
-    d = rng.normal(size=(5000, 3))
-    write_ply(ws / "mesh.ply", d / np.linalg.norm(d, axis=1, keepdims=True),  # vertices on the unit sphere
-              rng.integers(0, 255, (5000, 3), dtype=np.uint8))
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=0.5, resolution=30)  # as cider mesh writes it
+    sphere.paint_uniform_color([0.8, 0.2, 0.2])
+    o3d.io.write_triangle_mesh(str(ws / "mesh.ply"), sphere, write_ascii=False, write_vertex_colors=True)
     (ws / "records").mkdir(exist_ok=True)
-    (ws / "records" / "mesh.json").write_text('{"stage": "mesh", "num_triangles": 9996, "time_s": 1.5}')
+    (ws / "records" / "mesh.json").write_text('{"stage": "mesh", "num_triangles": %d, "time_s": 1.5}'
+                                              % len(sphere.triangles))
     write_report(ws, progress=False)
     page = (ws / "report.html").read_text()
-    assert "<h2>Mesh</h2>" in page and "mesh.ply: 5,000 vertices, 9,996 triangles" in page
+    assert "<h2>Mesh</h2>" in page and f"mesh.ply: {len(sphere.vertices):,} vertices, " \
+        f"{len(sphere.triangles):,} triangles." in page
     assert re.search(r"<td>mesh</td><td class=\"n\">1.5 s</td>", page)
-    assert len(images_of(page)) == 6 + 1 + 3  # photos, top view, three renders of the mesh
+    pictures = images_of(page)
+    assert len(pictures) == 6 + 1 + 3  # photos, top view, three renders of the mesh
+    for image in pictures[-3:]:  # triangles, not points: a disc without a hole, shaded red
+        drawn = (image < 230).any(axis=2)
+        outside = (~drawn).astype(np.uint8)
+        cv2.floodFill(outside, None, (0, 0), 2)  # the background reachable from the corner
+        assert drawn.mean() > 0.2 and (outside == 1).sum() == 0
+        middle = image[image.shape[0] // 2, image.shape[1] // 2]  # BGR: red facing the light
+        assert middle[2] > 150 and middle[1] < 80 and middle[0] < 80
+
+
+def test_a_mesh_whose_faces_cannot_be_read_is_drawn_as_its_vertices(tmp_path):
+    ws = noise_workspace(tmp_path / "ws", ring_cameras(), tmp_path / "photos")
+    d = np.random.default_rng(2).normal(size=(5000, 3))
+    write_ply(ws / "mesh.ply", d / np.linalg.norm(d, axis=1, keepdims=True), np.full((5000, 3), 90, np.uint8))
+    write_report(ws, progress=False)
+    page = (ws / "report.html").read_text()
+    assert "mesh.ply: 5,000 vertices (drawn as points: its faces could not be read)." in page
+    assert len(images_of(page)) == 6 + 1 + 3
 
 
 def test_names_from_the_workspace_are_escaped(tmp_path):

@@ -2,8 +2,9 @@
 import numpy as np
 
 from cider_pipeline.geometry import Camera, look_at
-from cider_pipeline.report.render import (BACKGROUND, render_camera, render_points, thumbnail, top_view, up_direction,
-                                          zbuffer)
+from cider_pipeline.report import render
+from cider_pipeline.report.render import (AMBIENT, BACKGROUND, render_camera, render_mesh, render_points, thumbnail,
+                                          top_view, up_direction, zbuffer)
 
 RED, GREEN = (255, 0, 0), (0, 255, 0)
 
@@ -110,3 +111,69 @@ def test_top_view_draws_the_cameras_and_the_points_from_above():
 def test_thumbnail_shrinks_to_the_long_side_and_never_enlarges():
     assert thumbnail(np.zeros((300, 600, 3), np.uint8), 240).shape == (120, 240, 3)
     assert thumbnail(np.zeros((30, 60, 3), np.uint8), 240).shape == (30, 60, 3)
+
+
+# --- the triangle rasterizer (render_mesh) -----------------------------------------------------
+
+def at_depth(uv, z):
+    """World points (the camera of :func:`camera`) that project to pixels ``uv`` at depth ``z``."""
+    uv = np.asarray(uv, np.float64)
+    return np.column_stack([(uv[:, 0] - 20.5) * z / 50, (uv[:, 1] - 10.5) * z / 50, np.broadcast_to(z, len(uv))])
+
+
+def test_a_triangle_covers_exactly_the_pixels_whose_centres_lie_in_it():
+    # corners at (u, v) = (10.25, 5.25), (30.25, 5.25), (10.25, 25.25): no pixel centre on an
+    # edge; centre (c + .5, r + .5) is inside iff c >= 10, r >= 5 and c + r <= 34: 20 * 21 / 2 pixels
+    corners = at_depth([(10.25, 5.25), (30.25, 5.25), (10.25, 25.25)], 5.0)
+    for order in ([0, 1, 2], [0, 2, 1]):  # either winding: both sides are drawn
+        image = render_mesh(camera(), corners, np.array([order]), np.array([RED] * 3, np.uint8))
+        want = sorted((r, c) for r in range(30) for c in range(40) if c >= 10 and r >= 5 and c + r <= 34)
+        assert sorted(map(tuple, drawn(image))) == want and len(want) == 210
+        # one colour, flat: the vertex colour times the shade at the centroid, lit from the camera
+        normal, ray = np.array([0, 0, 1.0]), corners.mean(axis=0)
+        shade = AMBIENT + (1 - AMBIENT) * abs(normal @ ray) / np.linalg.norm(ray)
+        assert {tuple(image[r, c]) for r, c in want} == {(round(255 * shade), 0, 0)}
+
+
+def test_vertex_colours_are_interpolated_across_the_triangle():
+    corners = at_depth([(10.25, 5.25), (30.25, 5.25), (10.25, 25.25)], 5.0)
+    image = render_mesh(camera(), corners, np.array([[0, 1, 2]]), np.array([RED, GREEN, (0, 0, 255)], np.uint8))
+    shade = render.shading(camera(), corners[None])[0]
+    for r, c in [(5, 10), (10, 15), (6, 27), (22, 11)]:
+        u, v = c + 0.5, r + 0.5  # fronto-parallel: the weights in the image are the world's
+        w1, w2 = (u - 10.25) / 20, (v - 5.25) / 20
+        want = shade * (255 * np.array([1 - w1 - w2, w1, w2]))
+        assert np.abs(image[r, c].astype(float) - want).max() <= 0.5 + 1e-9, (r, c)
+
+
+def test_the_nearer_surface_wins_with_perspective_correct_depth():
+    # a far wall z = 5.05 (green) and a plane tilted in depth, z = 4 + X (red): along the
+    # middle row a pixel's ray meets the tilted plane at z = 4 / (1 - (u - 20.5) / 50), nearer
+    # than the wall for u < 30.9: columns up to 30 red, 31 on green.  (Depth interpolated
+    # linearly in the image instead would put the crossing at u = 28.7.)
+    wall = np.array([[-3, -2, 5.05], [3, -2, 5.05], [3, 2, 5.05], [-3, 2, 5.05]])
+    tilted = np.array([[x, y, 4 + x] for x, y in [(-0.8, -0.5), (1.6, -0.5), (1.6, 0.5), (-0.8, 0.5)]])
+    quads = np.array([[0, 1, 2], [0, 2, 3]])
+    for first in ("wall", "tilted"):  # the order of the triangles does not matter
+        parts = [(wall, GREEN), (tilted, RED)] if first == "wall" else [(tilted, RED), (wall, GREEN)]
+        vertices = np.concatenate([p for p, _ in parts])
+        colors = np.repeat(np.array([c for _, c in parts], np.uint8), 4, axis=0)
+        image = render_mesh(camera(), vertices, np.concatenate([quads, quads + 4]), colors)
+        row = image[10]
+        red = [c for c in range(40) if row[c, 0] > 0 and row[c, 1] == 0]
+        assert red == list(range(8, 31)), first
+        assert all(row[c, 1] > 0 and row[c, 0] == 0 for c in range(40) if c not in red)
+
+
+def test_triangles_behind_the_camera_or_edge_on_are_not_drawn_and_big_ones_are_batched(monkeypatch):
+    behind = np.array([[0, 0, -4.0], [1, 0, -4.0], [0, 1, -4.0]])
+    edge_on = np.array([[0, 0, 4.0], [0, 0, 5.0], [0, 0, 6.0]])  # on one ray: no area
+    for corners in (behind, edge_on):
+        assert len(drawn(render_mesh(camera(), corners, np.array([[0, 1, 2]]), np.array([RED] * 3)))) == 0
+    assert len(drawn(render_mesh(camera(), np.zeros((0, 3)), np.zeros((0, 3), int), np.zeros((0, 3))))) == 0
+    # a triangle over the whole picture, rasterized in batches smaller than one triangle's box
+    big = at_depth([(-100, -100), (300, -100), (-100, 300)], 5.0)
+    whole = render_mesh(camera(), big, np.array([[0, 1, 2]] * 3), np.array([RED] * 3))
+    monkeypatch.setattr(render, "FRAGMENTS", 7)
+    assert len(drawn(whole)) == 40 * 30
+    assert (render_mesh(camera(), big, np.array([[0, 1, 2]] * 3), np.array([RED] * 3)) == whole).all()

@@ -1,9 +1,11 @@
 """The mesh stage: a coloured triangle surface ``OUT/mesh.ply`` from the fused cloud.
 
 The surface is open3d's screened Poisson reconstruction of ``fused.ply`` with the cloud's own
-normals (``cider fuse`` writes them facing the cameras, i.e. out of the object), at the octree
-depth of the preset.  Poisson closes every surface it makes, so three cuts keep only what the
-cloud supports:
+normals (``cider fuse`` writes them facing the cameras, i.e. out of the object).  Its octree
+depth is chosen from the cloud (:func:`auto_depth`): the finest cells about ``cell`` median
+point spacings wide, so the grid is as fine as the points whatever the scene's size and unit
+(``depth`` set to a number overrides it).  Poisson closes every surface it makes, so three cuts
+keep only what the cloud supports:
 
 1. the share ``trim`` of vertices with the lowest Poisson density (where fewest points were)
    is removed: it cleans the sheets Poisson extends from the cloud's edges and the blobs
@@ -40,15 +42,23 @@ from .utils import CiderError, atomic_path, file_fingerprint
 
 logger = logging.getLogger("cider")
 
-# depth: Poisson octree depth (a grid of 2^depth cells over the cloud's extent); trim: the share
-# of vertices of lowest density removed; margin: the crop box's enlargement (share of the
-# cloud's size per side); max_gap: the largest distance of a kept vertex from the cloud, in
-# median point spacings; max_triangles: decimation budget (None: no decimation)
+# depth: Poisson octree depth (a grid of 2^depth cells over the cloud's extent), or "auto":
+# cells about `cell` median point spacings wide (auto_depth); trim: the share of vertices of
+# lowest density removed; margin: the crop box's enlargement (share of the cloud's size per
+# side); max_gap: the largest distance of a kept vertex from the cloud, in median point
+# spacings; max_triangles: decimation budget (None: no decimation).  The figures that chose
+# them: docs/MESH.md
 confs = {
-    "fast": {"depth": 8, "trim": 0.02, "margin": 0.02, "max_gap": 4.0, "max_triangles": 200_000},
-    "default": {"depth": 10, "trim": 0.02, "margin": 0.02, "max_gap": 4.0, "max_triangles": None},
-    "high": {"depth": 11, "trim": 0.02, "margin": 0.02, "max_gap": 4.0, "max_triangles": None},
+    "fast": {"depth": "auto", "cell": 2.0, "trim": 0.02, "margin": 0.02, "max_gap": 1.5, "max_triangles": 200_000},
+    "default": {"depth": "auto", "cell": 1.0, "trim": 0.02, "margin": 0.02, "max_gap": 1.5, "max_triangles": None},
+    "high": {"depth": "auto", "cell": 0.5, "trim": 0.02, "margin": 0.02, "max_gap": 1.5, "max_triangles": None},
 }
+
+#: the depths "auto" chooses from
+AUTO_DEPTHS = (6, 12)
+
+#: open3d's Poisson grid spans the cloud's bounding cube enlarged by this factor (its ``scale``)
+POISSON_SCALE = 1.1
 
 FORMATS = ("ply", "obj", "glb")
 
@@ -84,8 +94,9 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
             return {**_summary(root, record), "skipped": True}
 
         points, colors, normals = read_cloud(cloud_path)
+        depth = (auto_depth(points, settings["cell"]) if settings["depth"] == "auto" else settings["depth"])
         with tqdm(total=4, desc="mesh", unit="step", disable=not progress) as steps:
-            mesh, density = poisson(points, normals, settings["depth"])
+            mesh, density = poisson(points, normals, depth)
             steps.update()
             mesh = trim_to_cloud(mesh, density, points, settings)
             steps.update()
@@ -96,7 +107,7 @@ def main(workspace_dir, conf: str = "default", *, depth: int | None = None, trim
             steps.update()
         stage.write_record(settings=settings, inputs=stage.inputs, output=output.name,
                            outputs=stage.fingerprints([output]),
-                           num_points=int(len(points)), num_vertices=len(mesh.vertices),
+                           num_points=int(len(points)), poisson_depth=depth, num_vertices=len(mesh.vertices),
                            num_triangles=len(mesh.triangles))
         return {**_summary(root, stage.record), "skipped": False}
 
@@ -106,7 +117,8 @@ def resolve_settings(conf: str, overrides: dict, fmt: str) -> dict:
     settings = resolve_preset("mesh", confs, conf, overrides)
     if fmt not in FORMATS:
         raise CiderError(f"unknown mesh format {fmt!r} (choose from {', '.join(FORMATS)})")
-    if not 1 <= int(settings["depth"]) <= 14:
+    if settings["depth"] != "auto" and not (isinstance(settings["depth"], (int, np.integer))
+                                            and 1 <= int(settings["depth"]) <= 14):
         raise CiderError(f"mesh: --depth must be in 1..14, not {settings['depth']}")
     if not 0 <= settings["trim"] < 1:
         raise CiderError(f"mesh: --trim must be in [0, 1), not {settings['trim']}")
@@ -114,7 +126,10 @@ def resolve_settings(conf: str, overrides: dict, fmt: str) -> dict:
         raise CiderError(f"mesh: the largest gap must be positive, not {settings['max_gap']}")
     if settings["max_triangles"] is not None and settings["max_triangles"] < 0:
         raise CiderError(f"mesh: --max-triangles must be positive (0: no decimation), not {settings['max_triangles']}")
-    return {**settings, "depth": int(settings["depth"]), "format": fmt}
+    if settings["cell"] <= 0:
+        raise CiderError(f"mesh: the cell size must be positive, not {settings['cell']}")
+    depth = settings["depth"] if settings["depth"] == "auto" else int(settings["depth"])
+    return {**settings, "depth": depth, "format": fmt}
 
 
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,6 +147,14 @@ def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not ok.all():
         logger.warning("%s: %d points without a normal left out of the mesh", path, int((~ok).sum()))
     return points[ok], colors[ok], normals[ok] / length[ok, None]
+
+
+def auto_depth(points: np.ndarray, cell: float) -> int:
+    """The octree depth whose finest cells are nearest (in log scale) to ``cell`` median point
+    spacings (:func:`median_spacing`) wide, within :data:`AUTO_DEPTHS`."""
+    extent = POISSON_SCALE * float((points.max(axis=0) - points.min(axis=0)).max())
+    depth = round(np.log2(max(extent / (cell * median_spacing(points)), 1.0)))
+    return int(np.clip(depth, *AUTO_DEPTHS))
 
 
 def poisson(points: np.ndarray, normals: np.ndarray, depth: int):
@@ -219,6 +242,7 @@ def write_mesh(path: Path, mesh) -> None:
 
 def _summary(root: Path, record: dict) -> dict:
     return {"output": str(root / record["output"]), "num_points": record.get("num_points"),
+            "poisson_depth": record.get("poisson_depth"),
             "num_vertices": record.get("num_vertices"), "num_triangles": record.get("num_triangles"),
             "time_s": (record.get("run") or {}).get("time_s", record.get("time_s")),
             "settings": record.get("settings")}

@@ -318,8 +318,8 @@ def fuse(out, output, overwrite, **o):
         _report_fuse(_run_fuse(out, o, overwrite, output))
 
 
-MESH_PRESET_HELP = ("Mesh preset: fast (Poisson depth 8, at most 200k triangles), default (depth 10) "
-                    "or high (depth 11).")
+MESH_PRESET_HELP = ("Mesh preset: the Poisson grid's cells about 2 median point spacings wide and at most 200k "
+                    "triangles (fast), 1 spacing (default) or half a spacing (high).")
 
 
 def _run_mesh(out, overwrite, preset="default", **kw):
@@ -338,7 +338,8 @@ def _report_mesh(s):
 @click.argument("out", type=click.Path())
 @click.option("--mesh-preset", type=click.Choice(["fast", "default", "high"]), default="default",
               show_default=True, help=MESH_PRESET_HELP)
-@click.option("--depth", type=int, default=None, help="Poisson octree depth (default: the preset's).")
+@click.option("--depth", type=int, default=None,
+              help="Poisson octree depth (default: chosen from the cloud's size and point spacing, see --mesh-preset).")
 @click.option("--trim", type=float, default=None,
               help="Share of vertices of lowest density removed (default 0.02; 0: none).")
 @click.option("--max-triangles", type=int, default=None, help="Decimate to this many triangles (0: no decimation).")

@@ -135,6 +135,25 @@ def test_cli_mesh_resumes_and_overwrite_redoes_it(tmp_path):
     assert code == 0 and "up to date" not in out, out
 
 
+def test_auto_depth_makes_cells_about_the_point_spacing():
+    # a 101 x 101 grid of spacing 0.01: extent 1, Poisson's cube 1.1, 110 spacings across it
+    g = np.linspace(0, 1, 101)
+    plane = np.column_stack([np.repeat(g, 101), np.tile(g, 101), np.zeros(101 * 101)])
+    assert mesh.median_spacing(plane) == pytest.approx(0.01)
+    # round(log2(110 / cell)): 110 -> 6.78 -> 7; 220 -> 7.78 -> 8; 55 -> 5.78 -> 6
+    assert [mesh.auto_depth(plane, cell) for cell in (1.0, 0.5, 2.0)] == [7, 8, 6]
+    assert mesh.auto_depth(plane * 1000, 1.0) == 7  # whatever the unit
+    assert mesh.auto_depth(plane, 100.0) == mesh.AUTO_DEPTHS[0] and mesh.auto_depth(plane, 1e-3) == mesh.AUTO_DEPTHS[1]
+
+
+def test_auto_depth_is_recorded_and_a_given_depth_wins(tmp_path):
+    root = workspace(tmp_path / "auto", sphere_cloud(1500))
+    points = mesh.read_cloud(root / "fused.ply")[0]
+    s = mesh.main(root, progress=False)
+    assert s["settings"]["depth"] == "auto" and s["poisson_depth"] == mesh.auto_depth(points, 1.0)
+    assert mesh.main(workspace(tmp_path / "given", sphere_cloud(1500)), depth=5, progress=False)["poisson_depth"] == 5
+
+
 @pytest.mark.parametrize("case, message", [
     ("missing", "run 'cider fuse' first"),
     ("tiny", "too few to mesh"),

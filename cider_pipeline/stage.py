@@ -118,7 +118,7 @@ def without_run(record: Mapping) -> dict:
 
 
 class Meter:
-    """The wall time and the peak resident memory (RSS) of the process since it started.
+    """The wall time and the peak resident memory (RSS) of the process since the meter started.
 
     A thread samples the RSS (``/proc/self/statm``) every ``interval`` seconds.  The kernel's
     own high-water mark (``ru_maxrss``) is exact but covers the whole process: when it rose

@@ -194,7 +194,7 @@ def stages(stages_: list[StageFacts]) -> str:
     for s in stages_:
         steps = ", ".join(f"{k} {v:.1f} s" for k, v in s.times.items())
         settings = json.dumps(s.settings, indent=1, sort_keys=True, default=str)
-        start = f"<br><span class=\"muted\">from {num(s.start_mib, '{:,.0f}')}</span>" if s.start_mib else ""
+        start = f"<br><span class=\"muted\">from {num(s.start_mib, '{:,.0f} MiB')}</span>" if s.start_mib else ""
         rows.append(f"<tr><td>{esc(s.name)}</td><td class=\"n\">{num(s.seconds, '{:.1f} s')}</td>"
                     f"<td class=\"n\">{num(s.peak_mib, '{:,.0f} MiB')}{start}</td>"
                     f"<td>{esc(steps) or '-'}</td><td><pre>{esc(settings)}</pre></td></tr>")

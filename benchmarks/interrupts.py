@@ -15,7 +15,7 @@ writing, SfM's threads, fusion, Poisson and the report's drawing are all hit), t
   ``cider check`` must find the workspace intact and its views must load; the report, which
   carries the time it was written, must be a whole page and ``cider check`` must find it intact).
 
-    python benchmarks/interrupts.py --tries 200 --json bench/interrupts.json
+    python benchmarks/interrupts.py --tries 200 --tries-of adapt=10 --json bench/interrupts.json
 
 The result (tries, crashes, files lost, per stage and signal) is printed as a table and
 written as JSON; docs/RELIABILITY.md quotes it.  A try counts as "in the running stage" when the
@@ -166,23 +166,37 @@ def one_try(base: Path, state: dict, stage: str, sig: str, delay: float, work: P
     return r
 
 
+def plan(stages: list[str], tries: int, fixed: dict[str, str]) -> list[str]:
+    """The stage of each try: the ``fixed`` ones ``{stage: tries}`` spread evenly through the
+    run, the other stages taking turns in the rest."""
+    fixed = {s: int(n) for s, n in fixed.items() if s in stages}
+    others = [s for s in stages if s not in fixed] or list(fixed)
+    schedule = [others[i % len(others)] for i in range(tries - sum(fixed.values()))]
+    for stage, n in fixed.items():
+        for k in range(n):
+            schedule.insert(min(len(schedule), round((k + 0.5) * (len(schedule) + 1) / n)), stage)
+    return schedule
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tries", type=int, default=200)
     ap.add_argument("--stages", default=",".join(STAGES))
+    ap.add_argument("--tries-of", action="append", default=[], metavar="STAGE=N",
+                    help="exactly N of the tries for STAGE, spread evenly among the others (a slow stage: adapt)")
     ap.add_argument("--photos", type=int, default=5, help="photos of the bundled example to use")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     rng = random.Random(args.seed)
     stages = args.stages.split(",")
+    schedule = plan(stages, args.tries, dict(t.split("=") for t in args.tries_of))
     with tempfile.TemporaryDirectory(prefix="cider-interrupts-") as tmp:
         base = Path(tmp)
         state = prepare(base, args.photos)
         print("uninterrupted:", ", ".join(f"{k} {v:.1f} s" for k, v in state["times"].items()), flush=True)
         results = []
-        for i in range(args.tries):
-            stage = stages[i % len(stages)]
+        for i, stage in enumerate(schedule):
             sig = rng.choice(list(SIGNALS))
             delay = rng.uniform(0.0, 0.9 * state["times"][stage])  # within the run, not after it
             r = one_try(base, state, stage, sig, delay, base / "work")

@@ -133,34 +133,54 @@ def match_by_name(names, targets, keys, on_ambiguous=None) -> dict[str, str]:
     return out
 
 
-def import_pycolmap():
-    """``pycolmap``, imported without letting it take over SIGTERM, and whole.
+@contextlib.contextmanager
+def signals_held():
+    """Hold SIGINT and SIGTERM back for the block (in the main thread; elsewhere it does
+    nothing), then deliver one that came meanwhile: for importing compiled libraries.
 
-    pycolmap's glog installs a failure-signal handler at import, which on SIGTERM prints a C
-    stack trace and kills the process at once: no temporary files removed, no lock released,
-    none of the CLI's "interrupted; finished work is kept" (the CLI's own handler, installed
-    earlier, is silently replaced).  The Python-level handlers of SIGTERM and SIGINT are set
-    again after the first import (from the main thread; elsewhere signals cannot be set).
+    An interrupt inside the import of a compiled module reaches Python code the module's
+    initialisation calls, and the library reports it as its own failure: pybind11 modules
+    (open3d's, pycolmap's C++ backend) raise "ImportError: initialization failed", pycolmap then
+    "Cannot import the C++ backend" (a traceback, exit 1).  So, for the block:
 
-    While it imports, SIGINT and SIGTERM are held back (blocked, then delivered once the
-    handlers are back): an interrupt inside the import of its C++ backend made pycolmap report
-    "Cannot import the C++ backend" (a traceback, exit 1) instead of an interrupt.
+    * the signals are blocked in this thread: threads the import starts inherit the mask, so a
+      signal never lands in a library thread (glog's handler, which pycolmap's import installs,
+      would kill the process there);
+    * their Python handlers only note the signal: one delivered to another thread, or one
+      already received as the block began, interrupts nothing inside the import;
+    * afterwards the handlers in place before the block are set again (a library that replaced
+      them, such as glog, loses them), and a noted or held-back signal reaches them.
     """
-    if "pycolmap" in sys.modules:
-        return sys.modules["pycolmap"]
-    main_thread = threading.current_thread() is threading.main_thread()
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
     signals = (signal.SIGTERM, signal.SIGINT)
-    saved = {s: signal.getsignal(s) for s in signals} if main_thread else {}
-    blocked = main_thread and hasattr(signal, "pthread_sigmask")
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, signals) if blocked else None
+    saved = {s: signal.getsignal(s) for s in signals}
+    noted: list[int] = []
+    for sig, handler in saved.items():
+        if callable(handler):
+            signal.signal(sig, lambda signum, frame: noted.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:
-        import pycolmap  # here, not at the top: the handlers are saved before and set again after
+        yield
     finally:
         for sig, handler in saved.items():
             if handler is not None:
                 signal.signal(sig, handler)
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held-back interrupt arrives now
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a held-back signal arrives now
+        if noted and callable(saved[noted[0]]):
+            saved[noted[0]](noted[0], None)  # Ctrl-C's, or cider's SIGTERM handler: KeyboardInterrupt
+
+
+def import_pycolmap():
+    """``pycolmap``, imported with the signals held back (:func:`signals_held`), which also
+    gives cider's SIGTERM and SIGINT handlers back after glog's failure-signal handler, installed
+    at import, replaced them (on SIGTERM it prints a C stack trace and kills the process at
+    once: no temporary files removed, no lock released)."""
+    if "pycolmap" in sys.modules:
+        return sys.modules["pycolmap"]
+    with signals_held():
+        import pycolmap  # here, not at the top: under signals_held
     return pycolmap
 
 

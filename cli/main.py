@@ -6,7 +6,9 @@ code 1, an interrupt (Ctrl-C or SIGTERM) exits with 130 and a hint that rerunnin
 The commands that write a workspace hold its lock ``OUT/.cider.lock`` through the stage
 runner (:func:`cider_pipeline.stage.running`): one cider run per workspace.  Each command imports
 its stage inside the command, so that ``cider --help`` and a mistyped flag answer at once
-instead of after importing torch, pycolmap and open3d.
+instead of after importing torch, pycolmap and open3d; it does so with the signals held back
+(:func:`cider_pipeline.utils.signals_held`), so that an interrupt during the import of a compiled
+library ends the run like any other interrupt instead of as that library's import failure.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import click
 from cli import entry
 from cli.entry import INTERRUPTED
 from cider_pipeline.stage import running
-from cider_pipeline.utils import CiderError
+from cider_pipeline.utils import CiderError, signals_held
 
 
 class _Formatter(logging.Formatter):
@@ -180,7 +182,8 @@ def fuse_options(f):
 
 
 def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
-    from cider_pipeline import sfm
+    with signals_held():
+        from cider_pipeline import sfm
 
     return sfm.main(
         photos, out, o["sfm_preset"], matcher=None if o["matcher"] == "auto" else o["matcher"],
@@ -191,7 +194,8 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
 
 
 def _run_depth(out, o, overwrite):
-    from cider_pipeline import depth
+    with signals_held():
+        from cider_pipeline import depth
 
     return depth.main(out, o["depth_preset"], method=o["method"], checkpoint=o["checkpoint"],
                       max_size=o["max_size"], num_depths=o["num_depths"], num_views=o["num_views"],
@@ -200,7 +204,8 @@ def _run_depth(out, o, overwrite):
 
 
 def _run_fuse(out, o, overwrite, output=None):
-    from cider_pipeline import fuse
+    with signals_held():
+        from cider_pipeline import fuse
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
@@ -224,7 +229,8 @@ def _report_sfm(s):
 
 
 def _run_adapt(out, o, overwrite, preset="default", progress=True, **kw):
-    from cider_pipeline import adapt
+    with signals_held():
+        from cider_pipeline import adapt
 
     return adapt.main(out, preset, checkpoint=o.get("checkpoint"), device=o.get("device", "auto"),
                       overwrite=overwrite, progress=progress, **kw)
@@ -323,7 +329,8 @@ MESH_PRESET_HELP = ("Mesh preset: the Poisson grid's cells about 2 median point 
 
 
 def _run_mesh(out, overwrite, preset="default", **kw):
-    from cider_pipeline import mesh
+    with signals_held():
+        from cider_pipeline import mesh
 
     return mesh.main(out, preset, overwrite=overwrite, **kw)
 
@@ -456,7 +463,8 @@ def _reconstruct(ctx, photos, out, overwrite, o):
 
 
 def _run_report(out, output=None, progress=True):
-    from cider_pipeline import report
+    with signals_held():
+        from cider_pipeline import report
 
     return report.main(out, output=output, progress=progress)
 
@@ -549,7 +557,8 @@ def check(out):
 @handle_errors
 def train(run_dir, preset, export_path, **o):
     """Train the network into RUN_DIR (checkpoints last.pt and best.pt, log.jsonl)."""
-    from cider_pipeline.train import loop
+    with signals_held():
+        from cider_pipeline.train import loop
 
     if export_path:
         e = loop.export_last(run_dir, export_path)
@@ -587,7 +596,8 @@ def _fmt(x, pct=False):
 @handle_errors
 def eval_poses_cmd(sparse, gt, image_dir, output):
     """Camera poses of a workspace (or COLMAP sparse model) SPARSE against GT, after a robust Sim3."""
-    from cider_pipeline import evaluate
+    with signals_held():
+        from cider_pipeline import evaluate
 
     r = evaluate.main_poses(sparse, gt, image_dir=image_dir, output=output)
     rot, cen, rel = r["rotation_error_deg"], r["center_error"], r["center_error_rel"]
@@ -620,7 +630,8 @@ def eval_depth_cmd(out, gt, image_dir, min_confidence, output):
     A workspace from SfM is brought to GT scale through the Sim3 of its cameras. The reference
     is cached in OUT/records/eval_reference.npz.
     """
-    from cider_pipeline import evaluate
+    with signals_held():
+        from cider_pipeline import evaluate
 
     r = evaluate.main_depth(out, gt, image_dir=image_dir, min_confidence=min_confidence, output=output)
     o = r["overall"]
@@ -647,7 +658,8 @@ def eval_depth_cmd(out, gt, image_dir, min_confidence, output):
 @handle_errors
 def eval_cloud_cmd(ply, gt, workspace, image_dir, mask_dir, threshold, output):
     """A fused cloud PLY: accuracy, completeness, F-score against the sparse GT reference."""
-    from cider_pipeline import evaluate
+    with signals_held():
+        from cider_pipeline import evaluate
 
     r = evaluate.main_cloud(ply, gt, workspace=workspace, image_dir=image_dir, mask_dir=mask_dir,
                             threshold=threshold, output=output)

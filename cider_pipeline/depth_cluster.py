@@ -40,7 +40,7 @@ from . import __version__
 from . import depth
 from . import workspace as ws
 from .device import pick_device
-from .utils import CiderError
+from .utils import CiderError, signals_held
 
 logger = logging.getLogger("cider")
 
@@ -124,7 +124,8 @@ def import_ray(local: bool):
     if local:
         _loopback_only()
     try:
-        import ray  # optional dependency: only a cluster run needs it (pip install cider-mvs[cluster])
+        with signals_held():  # a compiled library: an interrupt inside its import would be its error
+            import ray  # optional dependency: only a cluster run needs it (pip install cider-mvs[cluster])
     except ImportError:
         raise CiderError("--cluster ray needs Ray, which is not installed: pip install 'cider-mvs[cluster]' "
                          "(or pip install ray)") from None

@@ -75,7 +75,7 @@ def _within(root, scene, rel=0.02) -> float:
 
 def _depth(root, checkpoint=None, use_adapted=True):
     return depth_stage.main(root, num_depths=32, max_size=W, num_views=3, checkpoint=checkpoint,
-                            overwrite=True, progress=False, use_adapted=use_adapted)
+                            resolution="quarter", overwrite=True, progress=False, use_adapted=use_adapted)
 
 
 def _quick(**kw):

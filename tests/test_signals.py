@@ -20,7 +20,8 @@ def test_an_interrupt_inside_the_block_arrives_after_it(sig):
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, raise_interrupt)
-    try:
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)  # as the CLI sets it (a background
+    try:                                                                  # job starts with SIGINT ignored)
         finished = False
         with pytest.raises(KeyboardInterrupt):
             with signals_held():
@@ -32,6 +33,7 @@ def test_an_interrupt_inside_the_block_arrives_after_it(sig):
         assert finished
     finally:
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
 
 
 def test_a_handler_a_library_replaced_is_set_again():
@@ -39,6 +41,7 @@ def test_a_handler_a_library_replaced_is_set_again():
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, mine)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)  # as the CLI sets it
     try:
         with signals_held():
             signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as glog's install does, in C
@@ -47,6 +50,7 @@ def test_a_handler_a_library_replaced_is_set_again():
         assert not (signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGINT, signal.SIGTERM})
     finally:
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
 
 
 def test_without_a_signal_nothing_happens_and_other_threads_are_left_alone():

@@ -179,7 +179,7 @@ def _box(x: torch.Tensor, window: int) -> torch.Tensor:
 def _refine_band(views: Views, d4: torch.Tensor, c4: torch.Tensor, coarse_cam: Camera, cam: Camera,
                  r0: int, r1: int, step: float, window: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth and confidence of fine rows ``r0:r1`` (steps 1-4 of the module docstring)."""
-    h, w = r1 - r0, cam.width
+    w = cam.width
     u = torch.arange(w, dtype=torch.float32) + 0.5
     v = torch.arange(r0, r1, dtype=torch.float32) + 0.5
     vv, uu = torch.meshgrid(v, u, indexing="ij")

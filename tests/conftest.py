@@ -123,3 +123,22 @@ def one_line_error(out):
     lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and "Traceback" not in out, out
     return lines[0]
+
+
+# --- rendered scenes as network inputs -----------------------------------------------------------
+
+def grey_network_input(imgs, cams, dmin, dmax, size):
+    """A NetworkInput of grey float images (the reference first) and their cameras, as
+    ``prepare_input`` gives (3 equal channels; K at the images' resolution)."""
+    import torch
+
+    from cider_pipeline.depth import NetworkInput
+
+    images = torch.from_numpy(np.stack(imgs))[:, None].expand(-1, 3, -1, -1)[None].contiguous()
+
+    def T(a):
+        return torch.from_numpy(np.stack(a)).float()[None]
+
+    return NetworkInput(images=images, K=T([c.K for c in cams]), R=T([c.R for c in cams]),
+                        t=T([c.t for c in cams]), depth_min=torch.tensor([dmin]),
+                        depth_max=torch.tensor([dmax]), ref_camera=cams[0], size=size)

@@ -10,8 +10,8 @@ import math
 import cv2
 import numpy as np
 import torch
+from conftest import grey_network_input
 
-from cider_pipeline.depth import NetworkInput
 from cider_pipeline.geometry import Camera
 from cider_pipeline.model import depth_to_ordinal
 from cider_pipeline.planesweep import (DEPTH_MAP_OFFSET, peak_ratio_confidence, plane_sweep,
@@ -45,15 +45,7 @@ def render_plane_scene(W=160, H=128, f=120.0, flat_x=None, pad=(0, 0), seed=0, n
         canvas = np.zeros((H + pad[1], W + pad[0]), np.float32)
         canvas[:H, :W] = img
         imgs.append(canvas)
-    images = torch.from_numpy(np.stack(imgs))[:, None].expand(-1, 3, -1, -1)[None].contiguous()
-
-    def T(a):
-        return torch.from_numpy(np.stack(a)).float()[None]
-
-    inp = NetworkInput(images=images, K=T([c.K for c in cams]), R=T([c.R for c in cams]),
-                       t=T([c.t for c in cams]), depth_min=torch.tensor([DMIN]),
-                       depth_max=torch.tensor([DMAX]), ref_camera=cams[0], size=(W, H))
-    return inp, cams
+    return grey_network_input(imgs, cams, DMIN, DMAX, (W, H)), cams
 
 
 def quarter_plane_x(cam, h, w):

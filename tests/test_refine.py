@@ -13,9 +13,9 @@ import math
 import cv2
 import numpy as np
 import pytest
-import torch
+from conftest import grey_network_input
 
-from cider_pipeline.depth import NetworkInput, depth_camera
+from cider_pipeline.depth import depth_camera
 from cider_pipeline.geometry import Camera
 from cider_pipeline.model import FEATURE_OFFSET
 from cider_pipeline.refine import SCALES, fine_camera, refine
@@ -60,15 +60,7 @@ def render_step_scene(seed=0, noise=0.003):
         (img_fg, X_fg), (img_bg, _) = images
         img = np.where(X_fg[..., 0] < EDGE_X, img_fg, img_bg)
         imgs.append(np.clip(img + rng.normal(0, noise, img.shape), 0.01, 1).astype(np.float32))
-    images = torch.from_numpy(np.stack(imgs))[:, None].expand(-1, 3, -1, -1)[None].contiguous()
-
-    def T(a):
-        return torch.from_numpy(np.stack(a)).float()[None]
-
-    inp = NetworkInput(images=images, K=T([c.K for c in cams]), R=T([c.R for c in cams]),
-                       t=T([c.t for c in cams]), depth_min=torch.tensor([DMIN]),
-                       depth_max=torch.tensor([DMAX]), ref_camera=cams[0], size=(W, H))
-    return inp, cams
+    return grey_network_input(imgs, cams, DMIN, DMAX, (W, H)), cams
 
 
 def coarse_maps(inp, bias_planes=0.3):

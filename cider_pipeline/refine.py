@@ -31,7 +31,8 @@ PatchmatchNet's refinement the same job), for each pixel of the finer grid:
 
 The work goes by bands of :data:`BAND_ROWS` rows with a halo of ``2 (window // 2)`` rows, so the
 memory is a few dozen floats per pixel of a band or two whatever the image size, and the result
-is the same as in one piece; the bands run in as many threads as torch has, each op on one.  Figures: docs/BENCHMARKS.md, "Depth resolution".
+is the same as in one piece; the bands run in as many threads as torch has, each op on one.
+Figures: docs/BENCHMARKS.md, "Depth resolution".
 """
 from __future__ import annotations
 

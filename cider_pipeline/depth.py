@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -128,9 +127,7 @@ def depth_camera(ref_camera: Camera, offset: float = 0.0, scale: float = 0.25) -
     k is not centred at image coordinate (k + 0.5) / scale: the network's is
     :data:`cider_pipeline.model.FEATURE_OFFSET`.
     """
-    w = int(math.ceil(ref_camera.width * scale))
-    h = int(math.ceil(ref_camera.height * scale))
-    cam = ref_camera.scaled(scale, scale, w, h)
+    cam = refine.fine_camera(ref_camera, scale)
     cam.K[0, 2] += offset
     cam.K[1, 2] += offset
     return cam

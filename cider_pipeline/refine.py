@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry import Camera
+from .planesweep import GREY, MAX_COST, NCC_EPS, _content_size  # the same grey, NCC floor and worst cost
 
 #: ``--resolution``: the depth map's scale against the network input (the resized photo).
 SCALES = {"quarter": 0.25, "half": 0.5, "full": 1.0}
@@ -56,10 +57,7 @@ MARGIN = 0.02          # a candidate replaces the default only when its cost is 
 BEST_SOURCES = 2       # the cost of a depth: the mean of the best 2 sources' 1 - NCC
 STEPS = 2              # sub-plane search: +-2 half-plane steps around the chosen depth
 WINDOW = 7             # NCC patch side at the fine resolution (pixels)
-NCC_EPS = 1e-4         # patch variance floor, intensities in [0, 1] (as the plane sweep's)
-MAX_COST = 2.0         # the cost where no source sees the patch
 BAND_ROWS = 128
-GREY = (0.299, 0.587, 0.114)
 
 
 @dataclass
@@ -69,7 +67,6 @@ class Views:
     ref: torch.Tensor            # (h, w) grey of the reference, cropped to the fine grid
     sources: list[torch.Tensor]  # (1, 1, Hs, Ws) grey of each source (its canvas)
     extents: list[tuple[int, int]]  # (w, h) of each source's content on its canvas
-    K_ref: np.ndarray
     A: list[np.ndarray]          # per source: K_s R_rel K_ref^-1 (3, 3)
     b: list[np.ndarray]          # per source: K_s t_rel (3,)
 
@@ -130,16 +127,6 @@ def _grey(images: torch.Tensor, scale: float) -> torch.Tensor:
     return F.avg_pool2d(grey, f) if f > 1 else grey
 
 
-def _content_extent(img: torch.Tensor) -> tuple[int, int]:
-    """(w, h) of the bounding box of the non-zero pixels of a (1, H, W) canvas, from the top left."""
-    nz = img[0] != 0
-    rows = torch.nonzero(nz.any(dim=1))
-    cols = torch.nonzero(nz.any(dim=0))
-    if len(rows) == 0:
-        return 0, 0
-    return int(cols[-1]) + 1, int(rows[-1]) + 1
-
-
 def fine_views(inp, cam: Camera, scale: float) -> Views:
     """The grey images at ``scale`` and, per source, the maps taking a fine reference pixel at
     depth ``d`` to the source: ``p = d A x + b`` (``x = (u, v, 1)``, the source pixel ``p[:2] / p[2]``)."""
@@ -152,7 +139,7 @@ def fine_views(inp, cam: Camera, scale: float) -> Views:
     K_ref_inv = np.linalg.inv(cam.K)
     sources, extents, A, b = [], [], [], []
     for s in range(1, grey.shape[0]):
-        w, h = _content_extent(grey[s])
+        h, w = _content_size(grey[s])
         if w == 0:
             continue
         R_rel = R[s] @ R[0].T
@@ -161,7 +148,7 @@ def fine_views(inp, cam: Camera, scale: float) -> Views:
         extents.append((w, h))
         A.append(K[s] @ R_rel @ K_ref_inv)
         b.append(K[s] @ t_rel)
-    return Views(grey[0, 0, : cam.height, : cam.width], sources, extents, cam.K, A, b)
+    return Views(grey[0, 0, : cam.height, : cam.width], sources, extents, A, b)
 
 
 def _box(x: torch.Tensor, window: int) -> torch.Tensor:

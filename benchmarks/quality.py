@@ -108,7 +108,7 @@ def run_set(name: str, spec: dict, out: Path, methods, args) -> dict:
 
 
 def table(results: list[dict]) -> str:
-    head = ("set", "method", "w/in 0.5%", "w/in 1%", "w/in 2%", "med rel", "no depth", "points",
+    head = ("set", "method", "w/in 0.5%", "w/in 1%", "w/in 2%", "med rel", "signed", "no depth", "points",
             "F-score", "hull prec", "hull 2px", "masked hull", "masked 2px", "depth s")
     rows = [head]
     for r in results:
@@ -118,8 +118,11 @@ def table(results: list[dict]) -> str:
 
             def pct(x):
                 return "-" if x is None else f"{100 * x:.1f}"
+
+            def pct3(x):
+                return "-" if x is None else f"{100 * x:+.3f}"
             rows.append((r["set"], m, pct(d["within_0.5pct"]), pct(d["within_1pct"]), pct(d["within_2pct"]),
-                         pct(d["median_rel_error"]), pct(d["no_depth"]), str(v["fused_points"]),
+                         pct(d["median_rel_error"]), pct3(d.get("median_signed_rel_error")), pct(d["no_depth"]), str(v["fused_points"]),
                          pct(c["fscore"]), pct(c["hull_precision"]), pct(c.get("hull_precision_tol")),
                          pct(cm.get("hull_precision")), pct(cm.get("hull_precision_tol")), f"{v['depth_seconds']:.0f}"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]

@@ -622,10 +622,10 @@ def eval_group():
     """
 
 
-def _fmt(x, pct=False):
+def _fmt(x, pct=False, digits=1):
     if x is None:
         return "-"
-    return f"{100 * x:.1f} %" if pct else f"{x:.4g}"
+    return f"{100 * x:.{digits}f} %" if pct else f"{x:.4g}"
 
 
 @eval_group.command("poses")
@@ -677,7 +677,8 @@ def eval_depth_cmd(out, gt, image_dir, min_confidence, output):
     o = r["overall"]
     click.echo(f"depth: {r['views']} views, {o['count']} reference observations"
                + (" (aligned to GT by Sim3)" if r["aligned"] else ""))
-    click.echo(f"  median relative error {_fmt(o['median_rel_error'], True)}; within 0.5 % "
+    click.echo(f"  median relative error {_fmt(o['median_rel_error'], True)} (signed "
+               f"{_fmt(o['median_signed_rel_error'], True, 3)}); within 0.5 % "
                f"{_fmt(o['within_0.5pct'], True)}, 1 % {_fmt(o['within_1pct'], True)}, "
                f"2 % {_fmt(o['within_2pct'], True)}; no depth {_fmt(o['no_depth'], True)}")
     for name, v in sorted(r["per_view"].items()):

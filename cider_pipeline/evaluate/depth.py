@@ -6,7 +6,8 @@ to the workspace image and then to the depth map's own camera; nearest pixel: co
 ``floor(u)``, row ``floor(v)``) and compares with the reference depth.  The report (per view and
 over all observations pooled): ``count`` (observations that fall on the depth map), ``no_depth``
 (share with depth <= 0, or confidence below ``min_confidence`` when given),
-``median_rel_error`` (over those with depth), ``within_0.5pct`` / ``within_1pct`` /
+``median_rel_error`` (over those with depth), ``median_signed_rel_error`` (the median of
+``(pred - gt) / gt``: negative when depth is too near), ``within_0.5pct`` / ``within_1pct`` /
 ``within_2pct`` (share of *all* counted observations, so a missing depth counts as a miss; the
 thresholds are :data:`DEPTH_THRESHOLDS`), ``mean_rel_error``.  A workspace from SfM differs from
 GT by a similarity: pass ``sim3`` (the ``eval_poses`` report, a ``(s, R, t)`` tuple or just
@@ -41,8 +42,10 @@ def _depth_report(pred, gt, valid=None) -> dict:
         has &= np.asarray(valid, bool).ravel()
     n = int(gt.size)
     out = {"count": n, "no_depth": float(1 - has.mean()) if n else None}
-    rel = np.abs(pred[has] - gt[has]) / gt[has]
+    signed = (pred[has] - gt[has]) / gt[has]
+    rel = np.abs(signed)
     out["median_rel_error"] = float(np.median(rel)) if rel.size else None
+    out["median_signed_rel_error"] = float(np.median(signed)) if rel.size else None
     out["mean_rel_error"] = float(np.mean(rel)) if rel.size else None
     for th in DEPTH_THRESHOLDS:
         key = f"within_{th * 100:g}pct"

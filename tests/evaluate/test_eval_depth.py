@@ -43,6 +43,18 @@ def test_eval_depth_noise_invalid_and_scale(tmp_path):
     assert o["within_1pct"] == pytest.approx(2 / 3, abs=0.015)
     assert o["within_2pct"] == 1.0
     assert o["median_rel_error"] == pytest.approx(0.0075, abs=0.0005)
+    assert abs(o["median_signed_rel_error"]) < 0.001  # symmetric noise: no bias
+
+
+def test_eval_depth_signed_error_has_the_sign_of_the_bias(tmp_path):
+    cams = depth_cams()
+    make_workspace(tmp_path / "near", cams, lambda i, d: d * 0.997)
+    make_workspace(tmp_path / "far", cams, lambda i, d: d * 1.002)
+    near = eval_depth(tmp_path / "near", sphere_reference(cams))["overall"]
+    far = eval_depth(tmp_path / "far", sphere_reference(cams))["overall"]
+    assert near["median_signed_rel_error"] == pytest.approx(-0.003, abs=2e-4)
+    assert far["median_signed_rel_error"] == pytest.approx(0.002, abs=2e-4)
+    assert near["median_rel_error"] == pytest.approx(0.003, abs=2e-4)
 
     # left half of every map invalid: counted as no depth, and as misses
     def holes(i, d):

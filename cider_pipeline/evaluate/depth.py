@@ -2,8 +2,9 @@
 
 :func:`eval_depth` samples each workspace depth map at the pixels of a
 :class:`~cider_pipeline.evaluate.reference.SparseReference` (scaled from the reference image size
-to the workspace image and then to the depth map's own camera; nearest pixel: column
-``floor(u)``, row ``floor(v)``) and compares with the reference depth.  The report (per view and
+to the workspace image and then through the depth map's own camera, whose principal point
+may be moved (the network's maps); nearest pixel: column ``floor(u)``, row ``floor(v)`` of the
+depth map's coordinates) and compares with the reference depth.  The report (per view and
 over all observations pooled): ``count`` (observations that fall on the depth map), ``no_depth``
 (share with depth <= 0, or confidence below ``min_confidence`` when given),
 ``median_rel_error`` (over those with depth), ``median_signed_rel_error`` (the median of
@@ -106,13 +107,15 @@ def eval_depth(workspace_dir, reference: SparseReference, sim3=None,
             row = np.floor(uv[:, 1]).astype(np.int64)
             gt_all = z * sc
             inside = (z > 0) & (col >= 0) & (row >= 0) & (col < depth.shape[1]) & (row < depth.shape[0])
-        else:  # a GT-camera workspace: the reference pixels, rescaled to the depth map
+        else:  # a GT-camera workspace: the reference pixels, through the depth map's own camera
             rw, rh = reference.sizes[rname]
             vc = v.camera
-            sx = (vc.width / rw) * dcam.K[0, 0] / vc.K[0, 0]
-            sy = (vc.height / rh) * dcam.K[1, 1] / vc.K[1, 1]
-            col = np.floor(o[:, 0] * sx).astype(np.int64)
-            row = np.floor(o[:, 1] * sy).astype(np.int64)
+            u = o[:, 0] * (vc.width / rw)  # pixels of the workspace image
+            w = o[:, 1] * (vc.height / rh)
+            # the depth map's K may move the principal point (the network's output pixel k looks
+            # through image coordinate 4k + 0.5, not 4k + 2): map through it, not by a scale
+            col = np.floor(dcam.K[0, 0] * (u - vc.K[0, 2]) / vc.K[0, 0] + dcam.K[0, 2]).astype(np.int64)
+            row = np.floor(dcam.K[1, 1] * (w - vc.K[1, 2]) / vc.K[1, 1] + dcam.K[1, 2]).astype(np.int64)
             gt_all = o[:, 2]
             inside = (col >= 0) & (row >= 0) & (col < depth.shape[1]) & (row < depth.shape[0])
         pred = depth[row[inside], col[inside]].astype(np.float64) * s

@@ -145,3 +145,39 @@ def test_eval_depth_dense():
     assert o["no_depth"] == pytest.approx(0.25) and o["within_0.5pct"] == pytest.approx(0.75)
     with pytest.raises(ValueError, match="shapes"):
         eval_depth_dense(pred[:50], gt)
+
+
+def test_eval_depth_follows_a_depth_map_camera_with_a_moved_principal_point(tmp_path):
+    """The network's maps: output pixel k looks through image coordinate 4k + 0.5 (its K/4 has the
+    principal point moved by 0.375).  Each reference observation must meet the depth pixel whose
+    sample point is nearest; taking the map as a plain 1/4 grid is up to 3.5 px off."""
+    from cider_pipeline import workspace as ws
+    from cider_pipeline.evaluate.reference import SparseReference
+    from cider_pipeline.io import mvsnet
+    from cider_pipeline.io.pfm import write_pfm
+    from cider_pipeline.model import FEATURE_OFFSET
+    cams = depth_cams(2)
+    make_workspace(tmp_path / "ws", cams)
+    rng = np.random.default_rng(0)
+    obs, sizes = {}, {}
+    for i, cam in enumerate(cams):
+        dcam = cam.scaled(0.25)
+        dcam.K[0, 2] += FEATURE_OFFSET
+        dcam.K[1, 2] += FEATURE_OFFSET
+        h, w = cam.height // 4, cam.width // 4
+        d = (2.0 + 0.01 * np.arange(w)[None, :] + 0.5 * np.arange(h)[:, None]).astype(np.float32)
+        p = ws.depth_paths(tmp_path / "ws", i)
+        write_pfm(p["depth"], d)
+        mvsnet.write_cam(p["cam"], dcam.extrinsic, dcam.K, 2.0, 6.0)
+        r = rng.integers(1, h - 1, 500)
+        c = rng.integers(1, w - 1, 500)
+        off = rng.uniform(-1.99, 1.99, (500, 2))  # within 2 px of the sample at 4k + 0.5
+        o = np.zeros((500, 4))
+        o[:, 0] = 4 * c + 0.5 + off[:, 0]
+        o[:, 1] = 4 * r + 0.5 + off[:, 1]
+        o[:, 2] = d[r, c]
+        obs[cam.name] = o
+        sizes[cam.name] = (cam.width, cam.height)
+    ref = SparseReference([c.name for c in cams], sizes, np.zeros((0, 3)), obs)
+    o = eval_depth(tmp_path / "ws", ref)["overall"]
+    assert o["median_rel_error"] == 0 and o["within_0.5pct"] == 1.0

@@ -554,9 +554,11 @@ def check(out):
 
 @cli.command()
 @click.argument("run_dir", type=click.Path())
-@click.option("--preset", type=click.Choice(["paper", "cpu", "tiny"]), default="paper", show_default=True,
+@click.option("--preset", type=click.Choice(["paper", "cpu", "v2", "tiny"]), default="paper", show_default=True,
               help="paper: the paper's recipe (N=3, D=192, 640x512, RMSprop 1e-3 x0.9/10k); "
-                   "cpu: the same recipe at CPU scale (D=48, 160x128 crops, batch 2).")
+                   "cpu: the same recipe at CPU scale (D=48, 160x128 crops, batch 2); "
+                   "v2: cpu's scale with the confidence loss, depth loss on visible pixels only, "
+                   "Adam 1e-4, tabletop and room scenes and a growing scene cache (docs/TRAINING.md).")
 @click.option("--data", default="synthetic", show_default=True,
               help="'synthetic' (generated scenes cached in RUN_DIR/data) or an MVSNet/BlendedMVS folder.")
 @click.option("--iterations", type=int, default=None, help="Total iterations (default: the preset's).")
@@ -590,6 +592,16 @@ def check(out):
 @click.option("--ema", type=float, default=0.0, show_default=True,
               help="Validate and write an exponential moving average of the weights with this decay "
                    "(e.g. 0.999; 0 = off: the last step's weights).")
+@click.option("--conf-weight", type=float, default=None,
+              help="Weight of the confidence loss (default: the preset's; 0 in paper and cpu).")
+@click.option("--grow-scenes", type=int, default=None,
+              help="With --data synthetic: keep generating scenes in the background up to this many, "
+                   "read afresh every epoch (default: the preset's; off in paper and cpu).")
+@click.option("--scene-family", type=click.Choice(["room", "tabletop", "mixed"]), default=None,
+              help="Synthetic scenes: objects in a room, objects on a table before plain backgrounds, "
+                   "or both (default: the preset's).")
+@click.option("--textures", "texture_dir", type=click.Path(), default=None,
+              help="A folder of photos whose crops texture synthetic scenes.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda", "mps"]), default="auto", show_default=True)
 @click.option("--export", "export_path", type=click.Path(), default=None,
               help="Do not train: write the weights of RUN_DIR/last.pt (the latest iteration; their moving "

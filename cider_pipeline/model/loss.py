@@ -55,3 +55,35 @@ def cider_loss(depths_list: Sequence[Tensor], depth_gt: Tensor, mask: Optional[T
         per_head.append(err)
         total = w * err if total is None else total + w * err
     return total, per_head
+
+
+#: A depth is "right" for the confidence when its ordinal is this close to the GT's: the
+#: confidence is the mass of the 4 ordinals floor(k)-1 .. floor(k)+2, which holds the GT's
+#: ordinal exactly when |k - k_gt| is below about 2.
+RIGHT_ORDINALS = 2.0
+
+
+def confidence_targets(ordinal: Tensor, ordinal_gt: Tensor, valid: Tensor, visible: Tensor,
+                       textured: Tensor, background: Tensor) -> tuple[Tensor, Tensor]:
+    """``(target, supervised)`` of :func:`confidence_loss`, both (B, H, W) bool.
+
+    Supervised: pixels with GT depth (``valid``) and background pixels (real geometry beyond
+    the depth range, no GT depth).  Target 1 (confident) where the pixel has GT depth, some
+    source sees it, the reference has texture there and the estimate is within
+    :data:`RIGHT_ORDINALS` of the GT ordinal; 0 everywhere else it is supervised: unseen,
+    textureless, wrong, and background.
+    """
+    valid, background = valid.bool(), background.bool() & ~valid.bool()
+    right = (ordinal.detach() - ordinal_gt).abs() < RIGHT_ORDINALS
+    target = valid & visible.bool() & textured.bool() & right
+    return target, valid | background
+
+
+def confidence_loss(confidence: Tensor, target: Tensor, supervised: Tensor, eps: float = 1e-4) -> Tensor:
+    """Binary cross-entropy of the confidence (4-ordinal mass) against ``target`` over the
+    ``supervised`` pixels (their mean; 0, still differentiable, when there are none)."""
+    p = confidence.clamp(eps, 1 - eps)
+    t = target.to(p.dtype)
+    bce = -(t * torch.log(p) + (1 - t) * torch.log1p(-p))
+    sup = supervised.to(p.dtype)
+    return (bce * sup).sum() / sup.sum().clamp(min=1)

@@ -53,7 +53,22 @@ Returned dict (tensors; ``N = num_views``, reference first)::
     depth_min, depth_max ()  from the reference camera file
     depth_values (num_depths,) linear in depth between them
     depth_gt (H/4,W/4) float32   mask (H/4,W/4) bool
+    visible (H/4,W/4) bool    textured (H/4,W/4) bool    background (H/4,W/4) bool
     view_ids (N,) int64    scene (str)
+
+What the confidence is trained on (:func:`cider_pipeline.model.confidence_loss`), at the same
+quarter pixels as ``depth_gt``:
+
+* ``visible``: the reference pixel's GT point is seen by at least one of the chosen sources:
+  it projects inside that source's crop, in front of it, where the source's own GT depth agrees
+  within :data:`VISIBLE_REL_TOL` (so it is neither occluded nor out of view).  Sources without
+  a depth map count as not seeing anything.
+* ``textured``: the reference crop has texture there: the standard deviation of the grey image
+  (3x3 box mean first, so sensor noise of a few grey levels does not count) over a
+  :data:`TEXTURE_WINDOW` square exceeds :data:`TEXTURE_STD` (grey in [0, 1]).
+* ``background``: the scene's ``masks/NNNNNNNN.png`` (255 = background: real geometry beyond
+  the depth range, GT depth 0) says so; False without masks.  Such pixels have no depth to learn
+  but a confidence to learn: none.
 """
 from __future__ import annotations
 
@@ -75,6 +90,10 @@ from ..utils import CiderError
 IMAGE_DIRS = ("images", "blended_images")
 DEPTH_DIRS = ("depths", "rendered_depth_maps", "depth_gt", "depth_maps")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+MASK_DIRS = ("masks",)
+VISIBLE_REL_TOL = 0.01   # a source sees a reference point where its GT depth agrees this well
+TEXTURE_WINDOW = 9       # pixels: the square over which the grey level's spread is measured
+TEXTURE_STD = 0.01       # grey std (0..1) above which a pixel is textured (~2.5 grey levels)
 
 
 @dataclass
@@ -82,6 +101,7 @@ class ViewFiles:
     image: Path | list[Path]          # DTU: one file per lighting
     cam: Path
     depth: Path
+    mask: Path | None = None          # background mask (255 = background), where the scene has one
 
 
 @dataclass
@@ -108,6 +128,7 @@ def _mvsnet_scene(d: Path) -> SceneEntry | None:
     dep_dir = next((d / n for n in DEPTH_DIRS if (d / n).is_dir()), None)
     if img_dir is None or dep_dir is None:
         return None
+    mask_dir = next((d / n for n in MASK_DIRS if (d / n).is_dir()), None)
     pairs = read_pair(pair)
     views = {}
     for v in pairs:
@@ -116,7 +137,8 @@ def _mvsnet_scene(d: Path) -> SceneEntry | None:
         cam = d / "cams" / f"{stem}_cam.txt"
         dep = dep_dir / f"{stem}.pfm"
         if img is not None and cam.is_file() and dep.is_file():
-            views[v] = ViewFiles(img, cam, dep)
+            mask = _find_file(mask_dir, stem, (".png",)) if mask_dir is not None else None
+            views[v] = ViewFiles(img, cam, dep, mask)
     layout = "blendedmvs" if img_dir.name == "blended_images" else "mvsnet"
     return SceneEntry(d.name, views, {r: [s for s, _ in srcs] for r, srcs in pairs.items()}, layout)
 
@@ -199,6 +221,54 @@ def quarter_depth(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(valid, q, 0.0).astype(np.float32), valid
 
 
+def textured_mask(image: np.ndarray) -> np.ndarray:
+    """(H, W) bool: where the grey image has texture (module docstring, ``textured``)."""
+    img = np.asarray(image, dtype=np.float32)
+    grey = img.mean(axis=2) if img.ndim == 3 else img
+    grey = cv2.boxFilter(grey, -1, (3, 3), borderType=cv2.BORDER_REFLECT)
+    k = (TEXTURE_WINDOW, TEXTURE_WINDOW)
+    m = cv2.boxFilter(grey, -1, k, borderType=cv2.BORDER_REFLECT)
+    m2 = cv2.boxFilter(grey * grey, -1, k, borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(m2 - m * m, 0.0)) > TEXTURE_STD
+
+
+def visible_mask(depth_ref: np.ndarray, cam_ref: Camera, sources) -> np.ndarray:
+    """Which pixels of the reference's quarter GT (``depth_ref``, (h, w), 0 = none) at least one
+    source sees; ``sources``: (depth (H, W) at the source crop's resolution or None, the
+    source crop's camera).  The quarter pixel (r, c) looks through full-resolution pixel
+    (4r, 4c) (module docstring)."""
+    h, w = depth_ref.shape
+    o = int(round(4 * (0.5 - FEATURE_OFFSET) - 0.5))
+    rr, cc = np.mgrid[0:h, 0:w]
+    uv = np.stack([4 * cc + o + 0.5, 4 * rr + o + 0.5], axis=-1).reshape(-1, 2)
+    z = depth_ref.reshape(-1).astype(np.float64)
+    has = z > 0
+    seen = np.zeros(h * w, dtype=bool)
+    if not has.any():
+        return seen.reshape(h, w)
+    X = cam_ref.backproject(uv[has], z[has])
+    ok = np.zeros(int(has.sum()), dtype=bool)
+    for dsrc, cam in sources:
+        if dsrc is None:
+            continue
+        p, zs = cam.project(X)
+        c = np.floor(p[:, 0]).astype(np.int64)
+        r = np.floor(p[:, 1]).astype(np.int64)
+        inside = (zs > 0) & (c >= 0) & (r >= 0) & (c < dsrc.shape[1]) & (r < dsrc.shape[0])
+        ii = np.nonzero(inside)[0]
+        d = dsrc[r[ii], c[ii]]
+        ok[ii] |= (d > 0) & (np.abs(d - zs[ii]) <= VISIBLE_REL_TOL * zs[ii])
+    seen[np.nonzero(has)[0]] = ok
+    return seen.reshape(h, w)
+
+
+def _quarter(full: np.ndarray) -> np.ndarray:
+    """The values of a full-resolution (crop) map at the quarter GT's pixels."""
+    H, W = full.shape
+    o = int(round(4 * (0.5 - FEATURE_OFFSET) - 0.5))
+    return full[o:4 * (H // 4):4, o:4 * (W // 4):4][:H // 4, :W // 4]
+
+
 class MVSDataset(torch.utils.data.Dataset):
     """Samples (reference + sources) of MVSNet-format scenes; see the module docstring."""
 
@@ -277,6 +347,17 @@ class MVSDataset(torch.utils.data.Dataset):
             y0 = ((H - ch) // 2) // 4 * 4
         return x0, y0, cw, ch
 
+    @staticmethod
+    def _depth_crop(path: Path, W: int, H: int, win) -> np.ndarray:
+        """The view's GT depth on its crop ``win`` at the image's resolution (nearest resize when
+        the file has another one)."""
+        x0, y0, cw, ch = win
+        depth = read_pfm(path)
+        if depth.shape != (H, W):
+            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+        d = np.asarray(depth[y0:y0 + ch, x0:x0 + cw], dtype=np.float32)
+        return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
     def _depth_gt(self, path: Path, W: int, H: int, win) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, cw, ch = win
         depth = read_pfm(path)
@@ -291,6 +372,18 @@ class MVSDataset(torch.utils.data.Dataset):
         depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
         return quarter_depth(depth[y0:y0 + ch, x0:x0 + cw])
 
+    def _background(self, files: ViewFiles, W: int, H: int, win) -> np.ndarray:
+        """The quarter pixels the scene's mask calls background (all False without a mask)."""
+        x0, y0, cw, ch = win
+        if files.mask is None:
+            return np.zeros((ch // 4, cw // 4), dtype=bool)
+        m = cv2.imread(str(files.mask), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise CiderError(f"{files.mask}: cannot read the mask")
+        if m.shape != (H, W):
+            m = cv2.resize(m, (W, H), interpolation=cv2.INTER_NEAREST)
+        return _quarter(m[y0:y0 + ch, x0:x0 + cw] >= 128)
+
     # --- the sample --------------------------------------------------------------------------
     def __getitem__(self, index: int) -> dict:
         si, ref, srcs = self.samples[index]
@@ -303,8 +396,8 @@ class MVSDataset(torch.utils.data.Dataset):
             raise CiderError(f"{sc.views[ref].cam}: no depth range")
         win = self._window(cam0.width, cam0.height, rng)
         x0, y0, cw, ch = win
-        imgs, Ks, Rs, ts = [], [], [], []
-        for img, cam in loaded:
+        imgs, Ks, Rs, ts, crops = [], [], [], [], []
+        for v, (img, cam) in zip(views, loaded):
             H, W = img.shape[:2]
             vx, vy = x0, y0
             if vx + cw > W or vy + ch > H:  # a source of another size: its own centred window
@@ -312,6 +405,7 @@ class MVSDataset(torch.utils.data.Dataset):
                     raise CiderError(f"{sc.name}: view {cam.name} ({W}x{H}) is smaller than the crop {cw}x{ch}")
                 vx, vy = (W - cw) // 2, (H - ch) // 2
             c = cam.cropped(vx, vy, cw, ch)
+            crops.append((v, c, (vx, vy, cw, ch), W, H))
             im = img[vy:vy + ch, vx:vx + cw].astype(np.float32) / 255.0
             if self.color_jitter:
                 b = rng.uniform(0.95, 1.05)
@@ -323,6 +417,10 @@ class MVSDataset(torch.utils.data.Dataset):
             Rs.append(c.R)
             ts.append(c.t)
         depth_gt, mask = self._depth_gt(sc.views[ref].depth, cam0.width, cam0.height, win)
+        textured = _quarter(textured_mask(imgs[0].transpose(1, 2, 0)))
+        sources = [(self._depth_crop(sc.views[v].depth, W, H, w), c) for v, c, w, W, H in crops[1:]]
+        visible = visible_mask(depth_gt, crops[0][1], sources)
+        background = self._background(sc.views[ref], cam0.width, cam0.height, win)
         dmin, dmax = cam0.depth_range
         return {
             "images": torch.from_numpy(np.stack(imgs)),
@@ -334,6 +432,9 @@ class MVSDataset(torch.utils.data.Dataset):
             "depth_values": torch.linspace(dmin, dmax, self.num_depths, dtype=torch.float32),
             "depth_gt": torch.from_numpy(depth_gt),
             "mask": torch.from_numpy(mask),
+            "visible": torch.from_numpy(visible),
+            "textured": torch.from_numpy(np.ascontiguousarray(textured)),
+            "background": torch.from_numpy(np.ascontiguousarray(background & ~mask)),
             "view_ids": torch.tensor(views, dtype=torch.int64),
             "scene": sc.name,
         }

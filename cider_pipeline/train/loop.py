@@ -22,6 +22,7 @@ The run folder holds::
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import logging
 import random
@@ -34,7 +35,7 @@ import torch
 from tqdm import tqdm
 
 from ..device import pick_device
-from ..model import CIDER, PRESETS, ModelConfig, cider_loss
+from ..model import CIDER, PRESETS, ModelConfig, cider_loss, confidence_loss, confidence_targets, depth_to_ordinal
 from ..model.checkpoint import load_checkpoint, save_checkpoint
 from ..model.ema import update_ema
 from ..utils import CiderError, atomic_path
@@ -52,17 +53,26 @@ confs = {
               "optimizer": "rmsprop", "lr": 1e-3, "lr_decay": 0.9, "lr_decay_every": 10000,
               "iterations": 100000, "image_size": (640, 512), "num_scenes": 2000,
               "views_per_scene": 5, "val_scenes": 16, "val_every": 2000, "save_every": 500,
-              "log_every": 50, "normalize_loss": True, "depth_choices": None},
+              "log_every": 50, "normalize_loss": True, "depth_choices": None,
+              "conf_weight": 0.0, "depth_visible_only": False},
     "cpu": {"num_views": 3, "num_depths": 48, "crop": (160, 128), "batch_size": 2,
             "optimizer": "rmsprop", "lr": 1e-3, "lr_decay": 0.9, "lr_decay_every": 10000,
             "iterations": 8000, "image_size": (320, 256), "num_scenes": 500,
             "views_per_scene": 5, "val_scenes": 8, "val_every": 500, "save_every": 200,
-            "log_every": 25, "normalize_loss": True, "depth_choices": [32, 48, 64, 96]},
+            "log_every": 25, "normalize_loss": True, "depth_choices": [32, 48, 64, 96],
+            "conf_weight": 0.0, "depth_visible_only": False},
+    "v2": {"num_views": 3, "num_depths": 48, "crop": (160, 128), "batch_size": 2,
+           "optimizer": "adam", "lr": 1e-4, "lr_decay": 0.9, "lr_decay_every": 10000,
+           "iterations": 200000, "image_size": (320, 256), "num_scenes": 400,
+           "views_per_scene": 5, "val_scenes": 8, "val_every": 500, "save_every": 100,
+           "log_every": 25, "normalize_loss": True, "depth_choices": [32, 48, 64, 96],
+           "conf_weight": 0.1, "depth_visible_only": True, "grow_scenes": 20000},
     "tiny": {"num_views": 3, "num_depths": 16, "crop": (64, 64), "batch_size": 1,
              "optimizer": "adam", "lr": 1e-3, "lr_decay": 0.9, "lr_decay_every": 10000,
              "iterations": 30, "image_size": (96, 64), "num_scenes": 2,
              "views_per_scene": 3, "val_scenes": 1, "val_every": 1000000, "save_every": 10,
-             "log_every": 5, "normalize_loss": True, "depth_choices": None},
+             "log_every": 5, "normalize_loss": True, "depth_choices": None,
+             "conf_weight": 0.0, "depth_visible_only": False},
 }
 
 
@@ -70,6 +80,23 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % (2 ** 32))
     torch.manual_seed(seed)
+
+
+CONFIDENT = 0.8      # fusion's confidence threshold (the paper's)
+CONFIDENT_WRONG = 0.05  # a confident pixel this far off (relative) is confidently wrong
+
+
+def confidence_metrics(pred: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> dict:
+    """Over the pixels with GT depth: the share with confidence >= :data:`CONFIDENT`
+    (``confident``), and among those the share off by :data:`CONFIDENT_WRONG` or more
+    (``confident_wrong``)."""
+    m = mask.bool() & (gt > 0)
+    conf_m = (conf >= CONFIDENT) & m
+    n, nc = int(m.sum()), int(conf_m.sum())
+    rel = (pred.double() - gt.double()).abs() / gt.double().clamp(min=1e-12)
+    wrong = int(((rel >= CONFIDENT_WRONG) & conf_m).sum())
+    return {"confident": nc / n if n else float("nan"),
+            "confident_wrong": wrong / nc if nc else float("nan")}
 
 
 def depth_metrics(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> dict:
@@ -94,12 +121,41 @@ def _make_optimizer(name: str, params, lr: float):
     raise CiderError(f"unknown optimizer {name!r} (rmsprop or adam)")
 
 
+def scene_config(c: dict) -> SceneConfig:
+    """The synthetic scenes' settings of the run's settings ``c``."""
+    w, h = c["image_size"]
+    extra = {"family": c["scene_family"]} if c.get("scene_family") else {}
+    return SceneConfig(num_views=c["views_per_scene"], width=w, height=h,
+                       texture_dir=c.get("texture_dir"), **extra)
+
+
+def _grow(train_dir: str, num_scenes: int, seed: int, scfg: SceneConfig) -> None:
+    """Body of the process that grows the scene cache while the run trains (``grow_scenes``)."""
+    import os
+
+    os.nice(10)  # training comes first
+    torch.set_num_threads(1)
+    generate_dataset(Path(train_dir), num_scenes, seed, dataclasses.replace(scfg, num_threads=1),
+                     progress=False)
+
+
+def start_growing(train_dir: Path, c: dict, seed: int):
+    """A background process that adds scenes ``num_scenes`` .. ``grow_scenes - 1`` (seeds
+    ``[seed, i]`` as always) to ``train_dir``; None when the run does not grow its cache."""
+    if not c.get("grow_scenes") or c["grow_scenes"] <= c["num_scenes"] or c["data"] != "synthetic":
+        return None
+    import multiprocessing
+
+    proc = multiprocessing.get_context("spawn").Process(
+        target=_grow, args=(str(train_dir), int(c["grow_scenes"]), seed, scene_config(c)), daemon=True)
+    proc.start()
+    return proc
+
+
 def _prepare_data(run: Path, data: str, c: dict, seed: int, progress: bool):
     """Training and validation folders of MVSNet-format scenes."""
     if data == "synthetic":
-
-        w, h = c["image_size"]
-        scfg = SceneConfig(num_views=c["views_per_scene"], width=w, height=h)
+        scfg = scene_config(c)
         train_dir = run / "data" / "train"
         val_dir = run / "data" / "val"
         generate_dataset(val_dir, c["val_scenes"], seed + 10_000_000, scfg, progress=progress)
@@ -116,6 +172,7 @@ def evaluate(model, loader, num_depths: int, device) -> dict:
     """Depth metrics of the last head over a validation loader (full images)."""
     model.eval()
     acc: dict = {}
+    cnt: dict = {}
     n = 0
     with torch.no_grad():
         for b in loader:
@@ -124,11 +181,14 @@ def evaluate(model, loader, num_depths: int, device) -> dict:
             m = depth_metrics(out["depth"].cpu(), b["depth_gt"], b["mask"])
             if m["pixels"] == 0:
                 continue
+            m |= confidence_metrics(out["depth"].cpu(), out["confidence"].cpu(), b["depth_gt"], b["mask"])
             for k, v in m.items():
-                acc[k] = acc.get(k, 0.0) + v
+                if v == v:  # a sample without confident pixels has no confident_wrong share
+                    acc[k] = acc.get(k, 0.0) + v
+                    cnt[k] = cnt.get(k, 0) + 1
             n += 1
     model.train()
-    return {k: v / max(n, 1) for k, v in acc.items()} | {"samples": n}
+    return {k: v / cnt[k] for k, v in acc.items()} | {"samples": n}
 
 
 def _save_state(path: Path, model, config, opt, sched, it: int, best: float, c: dict, shadow=None) -> None:
@@ -175,7 +235,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          resume: bool = False, init_checkpoint=None, device: str = "auto", progress: bool = True,
          max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
          self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None,
-         ema: float = 0.0) -> dict:
+         ema: float = 0.0, conf_weight: float | None = None, grow_scenes: int | None = None,
+         scene_family: str | None = None, texture_dir=None) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
@@ -193,10 +254,20 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     ``ema`` (0 = off): validate, and write to ``best.pt``, an exponential moving average of the
     weights (and of batch norm's running statistics), ``a <- ema * a + (1 - ema) * w`` after each
     step, instead of the last step's weights; kept in ``last.pt`` for ``--resume``.
+
+    ``conf_weight``: weight of the confidence loss (:func:`cider_pipeline.model.confidence_loss`:
+    confidence low where no source sees the pixel, where the reference has no texture, where the
+    depth is wrong, and on background; high elsewhere); 0 in the ``paper`` and ``cpu`` presets.
+    ``grow_scenes``: with ``--data synthetic``, a background process keeps adding scenes to the
+    cache up to this count while the run trains, and every epoch reads what is there, so a long
+    run meets new scenes (which ones, by a given iteration, depends on the machine's speed).
+    ``scene_family``, ``texture_dir``: :class:`SceneConfig`'s ``family`` and ``texture_dir``.
     """
     c = _settings(conf, {"iterations": iterations, "num_depths": num_depths, "crop": crop,
                          "batch_size": batch_size, "optimizer": optimizer, "lr": lr,
-                         "num_scenes": num_scenes},
+                         "num_scenes": num_scenes, "conf_weight": conf_weight,
+                         "grow_scenes": grow_scenes, "scene_family": scene_family,
+                         "texture_dir": None if texture_dir is None else str(texture_dir)},
                   variant=variant, seed=seed, data=data, ema=ema, self_supervised=self_supervised,
                   self_every=self_every, self_weight=self_weight,
                   self_sparse_weight=self_sparse_weight, real_val=real_val)
@@ -259,8 +330,7 @@ class _Validation:
 def _datasets(run: Path, data: str, c: dict, seed: int, progress: bool):
     """The training set (random crops, augmented) and the validation (full images)."""
     train_dir, val_dir = _prepare_data(run, data, c, seed, progress)
-    train_set = MVSDataset(train_dir, num_views=c["num_views"], num_depths=c["num_depths"],
-                           crop=tuple(c["crop"]), augment=True, seed=seed)
+    train_set = training_set(train_dir, c, seed)
     if len(train_set) == 0:
         raise CiderError(f"{train_dir}: no training samples")
     val = _Validation()
@@ -269,6 +339,12 @@ def _datasets(run: Path, data: str, c: dict, seed: int, progress: bool):
                              crop=None, augment=False, seed=seed)
         val.loader = torch.utils.data.DataLoader(val_set, batch_size=1, shuffle=False)
     return train_set, val
+
+
+def training_set(train_dir: Path, c: dict, seed: int) -> MVSDataset:
+    """The scenes in ``train_dir`` now, as random augmented crops."""
+    return MVSDataset(train_dir, num_views=c["num_views"], num_depths=c["num_depths"],
+                      crop=tuple(c["crop"]), augment=True, seed=seed, top_k=c.get("top_k"))
 
 
 def _self_supervised_data(self_supervised, c: dict) -> list:
@@ -362,30 +438,41 @@ def _train(run: Path, t: _Training, train_set, val: _Validation, real: list, c: 
            it: int, best: float, log, t_start: float, dev, progress: bool,
            max_minutes: float | None) -> tuple[int, float]:
     """Step from iteration ``it`` to ``c["iterations"]`` (or until ``max_minutes``), logging,
-    validating and saving ``last.pt`` on their schedules; returns the iteration and best score."""
+    validating and saving ``last.pt`` on their schedules; returns the iteration and best score.
+    A run that grows its scene cache (``grow_scenes``) reads the cache afresh every epoch."""
     gen = torch.Generator().manual_seed(seed + it)
-    loader = torch.utils.data.DataLoader(train_set, batch_size=c["batch_size"], shuffle=True,
-                                         drop_last=True, generator=gen, num_workers=0)
+    grower = start_growing(run / "data" / "train", c, seed)
     t.model.train()
     bar = tqdm(total=c["iterations"], initial=it, desc="train", unit="it", disable=not progress)
     stop = False
     loss_avg = None
-    while it < c["iterations"] and not stop:
-        for b in loader:
-            step = _train_step(t, b, real, c, seed, it, dev)
-            if step is None:
-                continue
-            it += 1
-            bar.update(1)
-            loss_avg = _log_step(log, bar, step, t, c, it, loss_avg, t_start)
-            if val and it % c["val_every"] == 0:
-                best = _validate_and_keep_best(run, t, val, c, it, best, log, dev)
-            if it % c["save_every"] == 0:
-                _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
-            if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
-                stop = True
-            if it >= c["iterations"] or stop:
-                break
+    try:
+        while it < c["iterations"] and not stop:
+            if grower is not None:
+                train_set = training_set(run / "data" / "train", c, seed)
+                log.write(json.dumps({"iter": it, "scenes": len(train_set.scenes),
+                                      "samples": len(train_set)}) + "\n")
+            loader = torch.utils.data.DataLoader(train_set, batch_size=c["batch_size"], shuffle=True,
+                                                 drop_last=True, generator=gen, num_workers=0)
+            for b in loader:
+                step = _train_step(t, b, real, c, seed, it, dev)
+                if step is None:
+                    continue
+                it += 1
+                bar.update(1)
+                loss_avg = _log_step(log, bar, step, t, c, it, loss_avg, t_start)
+                if val and it % c["val_every"] == 0:
+                    best = _validate_and_keep_best(run, t, val, c, it, best, log, dev)
+                if it % c["save_every"] == 0:
+                    _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
+                if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
+                    stop = True
+                if it >= c["iterations"] or stop:
+                    break
+    finally:
+        if grower is not None:
+            grower.terminate()
+            grower.join(10)
     bar.close()
     return it, best
 
@@ -397,13 +484,18 @@ def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, 
     out = t.model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
                   b["depth_min"].to(dev), b["depth_max"].to(dev), D)
     gt, mask = b["depth_gt"].to(dev), b["mask"].to(dev)
-    if mask.sum() == 0:
+    depth_mask = mask & b["visible"].to(dev) if c.get("depth_visible_only") else mask
+    if depth_mask.sum() == 0:
         return None
     if c["normalize_loss"]:
         scale = (b["depth_max"] - b["depth_min"]).to(dev).float().view(-1, 1, 1)
-        loss, _ = cider_loss([d / scale for d in out["depths"]], gt / scale, mask)
+        loss, _ = cider_loss([d / scale for d in out["depths"]], gt / scale, depth_mask)
     else:
-        loss, _ = cider_loss(out["depths"], gt, mask)
+        loss, _ = cider_loss(out["depths"], gt, depth_mask)
+    conf_terms = None
+    if c.get("conf_weight"):
+        loss_c, conf_terms = _confidence_term(out, b, gt, mask, D, dev)
+        loss = loss + c["conf_weight"] * loss_c
     ss_terms = None
     if real and (it + 1) % c["self_every"] == 0:
         loss_ss, ss_terms = _self_supervised_loss(t.model, real, seed, it, D, dev)
@@ -415,7 +507,24 @@ def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, 
     if t.shadow is not None:
         update_ema(t.shadow, t.model, t.ema, buffers=True)  # training moves batch norm's statistics
     return {"loss": float(loss.detach()), "depth": out["depth"], "gt": gt, "mask": mask,
-            "self_supervised": ss_terms}
+            "self_supervised": ss_terms, "confidence": conf_terms}
+
+
+def _confidence_term(out: dict, b: dict, gt, mask, D: int, dev):
+    """The confidence loss of the last head (:func:`cider_pipeline.model.confidence_loss`) and
+    what is logged of it: the loss, the share of confident targets, the mean confidence on the
+    targets and off them."""
+    dmin, dmax = b["depth_min"].to(dev), b["depth_max"].to(dev)
+    k_gt = depth_to_ordinal(torch.where(mask, gt, torch.ones_like(gt)), dmin, dmax, D)
+    target, sup = confidence_targets(out["ordinal"], k_gt, mask, b["visible"].to(dev),
+                                     b["textured"].to(dev), b["background"].to(dev))
+    loss = confidence_loss(out["confidence"], target, sup)
+    conf = out["confidence"].detach()
+    on, off = target & sup, ~target & sup
+    terms = {"loss": float(loss.detach()), "target_share": float(on.sum() / sup.sum().clamp(min=1)),
+             "conf_on": float(conf[on].mean()) if on.any() else None,
+             "conf_off": float(conf[off].mean()) if off.any() else None}
+    return loss, terms
 
 
 def _log_step(log, bar, step: dict, t: _Training, c: dict, it: int, loss_avg: float | None,
@@ -430,6 +539,8 @@ def _log_step(log, bar, step: dict, t: _Training, c: dict, it: int, loss_avg: fl
                "elapsed_s": time.time() - t_start}
         if step["self_supervised"] is not None:
             rec["self_supervised"] = step["self_supervised"]
+        if step.get("confidence") is not None:
+            rec["confidence"] = step["confidence"]
         log.write(json.dumps(rec) + "\n")
         log.flush()
         bar.set_postfix(loss=f"{loss_avg:.4f}", w1=f"{m['within_1']:.2f}")

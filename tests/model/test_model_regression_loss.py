@@ -75,3 +75,50 @@ def test_loss_rejects_bad_arguments():
         cider_loss([gt, gt], gt, weights=[1.0])
     with pytest.raises(ValueError):
         cider_loss([torch.ones(1, 3, 2)], gt)
+
+
+# --- the confidence loss ------------------------------------------------------------------------
+
+def test_confidence_targets_are_one_only_where_seen_textured_and_right():
+    from cider_pipeline.model import confidence_targets
+    k = torch.tensor([[[10.0, 10.0, 10.0, 10.0, 10.0, 10.0]]])
+    k_gt = torch.tensor([[[10.5, 11.9, 12.1, 10.0, 10.0, 0.0]]])
+    valid = torch.tensor([[[1, 1, 1, 1, 1, 0]]]).bool()
+    visible = torch.tensor([[[1, 1, 1, 0, 1, 0]]]).bool()
+    textured = torch.tensor([[[1, 1, 1, 1, 0, 0]]]).bool()
+    background = torch.tensor([[[0, 0, 0, 0, 0, 1]]]).bool()
+    target, sup = confidence_targets(k, k_gt, valid, visible, textured, background)
+    # right (0.5 and 1.9 ordinals off), wrong (2.1 off), unseen, textureless, background
+    assert target.tolist() == [[[True, True, False, False, False, False]]]
+    assert sup.all()
+    _, sup = confidence_targets(k, k_gt, valid, visible, textured, torch.zeros_like(background))
+    assert sup.tolist() == [[[True] * 5 + [False]]]   # no depth and not background: no say
+
+
+def test_confidence_loss_is_the_mean_bce_over_supervised_pixels():
+    from cider_pipeline.model import confidence_loss
+    conf = torch.tensor([[[0.9, 0.2, 0.5, 0.7]]])
+    target = torch.tensor([[[1, 0, 1, 0]]]).bool()
+    sup = torch.tensor([[[1, 1, 1, 0]]]).bool()
+    expected = -(math.log(0.9) + math.log(0.8) + math.log(0.5)) / 3
+    assert float(confidence_loss(conf, target, sup)) == pytest.approx(expected, rel=1e-5)
+    assert float(confidence_loss(conf, target, torch.zeros_like(sup))) == 0.0
+
+
+def test_confidence_loss_gradient_spreads_an_unseen_pixel_and_sharpens_a_right_one():
+    from cider_pipeline.model import confidence_loss
+    D = 16
+    logits = torch.zeros(1, D, 1, 2)
+    logits[0, 8] = 3.0
+    logits.requires_grad_(True)
+    target = torch.tensor([[[True, False]]])
+    for _ in range(50):
+        prob = torch.softmax(logits, 1)
+        loss = confidence_loss(confidence_from_prob(prob), target, torch.ones_like(target))
+        g, = torch.autograd.grad(loss, logits)
+        with torch.no_grad():
+            logits -= 1.0 * g
+    conf = confidence_from_prob(torch.softmax(logits, 1))[0, 0]
+    start = confidence_from_prob(torch.softmax(torch.where(torch.arange(D).view(1, D, 1, 1) == 8, 3.0, 0.0)
+                                              .expand(1, D, 1, 2), 1))[0, 0]
+    assert conf[0] > start[0] + 0.05 and conf[1] < start[1] - 0.2

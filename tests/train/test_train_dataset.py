@@ -221,3 +221,77 @@ def test_missing_files_are_skipped(scene, tmp_path):
     ds = MVSDataset(tmp_path, num_views=3, augment=False)
     assert sorted(ref for _, ref, _ in ds.samples) == [0, 1, 2]
     assert all(3 not in srcs for _, _, srcs in ds.samples)
+
+
+# --- what the confidence is trained on: visibility, texture, background -------------------------
+
+def _plane_pair(W=64, H=48, f=50.0, z=2.0, tx=0.5):
+    """A reference at the origin and a source moved ``tx`` along x, both facing a plane at ``z``."""
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    ref = Camera(K=K, R=np.eye(3), t=np.zeros(3), width=W, height=H)
+    src = Camera(K=K, R=np.eye(3), t=np.array([-tx, 0.0, 0.0]), width=W, height=H)
+    return ref, src, np.full((H, W), z, np.float32)
+
+
+def test_visible_mask_is_the_part_of_the_plane_inside_the_source():
+    from cider_pipeline.train.dataset import visible_mask
+    ref, src, plane = _plane_pair()
+    q, _ = quarter_depth(plane)
+    vis = visible_mask(q, ref, [(plane, src)])
+    # source pixel u' = u - f tx / z = u - 12.5: inside where u >= 12.5
+    u = 4 * np.arange(q.shape[1]) + 0.5
+    expected = np.broadcast_to(u - 12.5 >= 0, q.shape)
+    np.testing.assert_array_equal(vis, expected)
+    assert 0 < vis.mean() < 1
+
+
+def test_visible_mask_occluded_and_missing_sources_see_nothing():
+    from cider_pipeline.train.dataset import visible_mask
+    ref, src, plane = _plane_pair()
+    q, _ = quarter_depth(plane)
+    occluded = plane.copy()
+    occluded[:, 30:40] = 1.0  # something nearer in front of the plane, in the source
+    vis = visible_mask(q, ref, [(occluded, src)])
+    u_src = 4 * np.arange(q.shape[1]) + 0.5 - 12.5
+    hidden = (u_src >= 30) & (u_src < 40)
+    assert hidden.any()
+    assert not vis[:, hidden].any() and vis[:, (u_src >= 0) & ~hidden].all()
+    assert not visible_mask(q, ref, [(None, src)]).any()
+    # a second source that sees everything makes every pixel visible
+    both = visible_mask(q, ref, [(occluded, src), (plane, ref)])
+    assert both.all()
+
+
+def test_textured_mask_flat_noise_is_not_texture_a_pattern_is():
+    from cider_pipeline.train.dataset import textured_mask
+    rng = np.random.default_rng(0)
+    flat = 0.4 + rng.normal(0, 2.5 / 255, (48, 64, 3))   # sensor noise of 2.5 grey levels
+    assert not textured_mask(flat.astype(np.float32)).any()
+    stripes = np.zeros((48, 64, 3), np.float32)
+    stripes[:, ::4] = 0.3                                  # a weak pattern: 0.3 every 4th column
+    assert textured_mask(stripes).all()
+
+
+def test_samples_carry_visibility_texture_and_background(tmp_path):
+    sc = generate_scene(4, SceneConfig(width=160, height=128, num_views=3, rig="ring",
+                                       appearance_changes=False))
+    root = write_scene_mvsnet(sc, tmp_path / "scene_00000")
+    (root / "masks").mkdir()
+    m = np.zeros((128, 160), np.uint8)
+    m[:, :40] = 255
+    for i in range(3):
+        cv2.imwrite(str(root / "masks" / f"{i:08d}.png"), m)
+    s = MVSDataset(tmp_path, num_views=3, augment=False)[0]
+    for k in ("visible", "textured", "background"):
+        assert s[k].shape == s["depth_gt"].shape and s[k].dtype == torch.bool
+    assert s["visible"].float().mean() > 0.3        # neighbouring ring views see most of it
+    assert not (s["visible"] & ~s["mask"]).any()    # no GT depth, nothing to see
+    # the mask's background is reported only where there is no GT depth (here: nowhere)
+    assert not s["background"].any()
+    d = root / "depths" / "00000000.pfm"
+    from cider_pipeline.io.pfm import read_pfm
+    dep = read_pfm(d)
+    dep[:, :40] = 0
+    write_pfm(d, dep)
+    s = MVSDataset(tmp_path, num_views=3, augment=False)[0]
+    assert s["background"][:, :8].all() and not s["background"][:, 12:].any()

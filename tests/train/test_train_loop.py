@@ -201,3 +201,47 @@ def test_without_ema_nothing_changes_in_the_state(tmp_path):
     st = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
     assert "ema_model" not in st and "ema" not in st["settings"]
     assert not loop.export_last(run, tmp_path / "w.pt")["ema"]
+
+
+def test_confidence_loss_is_logged_and_validation_scores_confident_pixels(tmp_path):
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=10, num_scenes=1, conf_weight=0.5, progress=False)
+    log = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+    steps = [r for r in log if "confidence" in r]
+    assert steps and all(0 <= r["confidence"]["target_share"] <= 1 and r["confidence"]["loss"] > 0
+                         for r in steps)
+    val = [r["val"] for r in log if "val" in r][-1]
+    assert 0 <= val["confident"] <= 1
+    assert "confident_wrong" in val or val["confident"] == 0
+    plain = tmp_path / "plain"
+    loop.main(plain, "tiny", iterations=2, num_scenes=1, progress=False)
+    assert not any("confidence" in json.loads(ln) for ln in (plain / "log.jsonl").read_text().splitlines())
+
+
+def test_confidence_metrics_count_confident_pixels_that_are_far_off():
+    gt = torch.full((1, 2, 5), 10.0)
+    pred = torch.tensor([[[10.0, 10.4, 10.6, 9.0, 10.0], [10.0, 12.0, 10.0, 10.0, 10.0]]])
+    conf = torch.tensor([[[0.9, 0.9, 0.9, 0.9, 0.1], [0.1, 0.1, 0.1, 0.1, 0.1]]])
+    m = loop.confidence_metrics(pred, conf, gt, torch.ones_like(gt, dtype=torch.bool))
+    assert m["confident"] == pytest.approx(0.4)            # 4 of 10 pixels
+    assert m["confident_wrong"] == pytest.approx(0.5)      # 10.6 and 9.0 are >= 5 % off
+
+
+def test_the_growing_cache_adds_the_seeded_scenes_and_each_epoch_reads_them(tmp_path):
+    c = dict(loop.confs["tiny"], num_scenes=1, grow_scenes=3, data="synthetic")
+    train = tmp_path / "run" / "data" / "train"
+    proc = loop.start_growing(train, c, seed=5)
+    proc.join(120)
+    assert proc.exitcode == 0
+    scenes = sorted(p.name for p in train.iterdir() if (p / "scene.json").is_file())
+    assert scenes == ["scene_00000", "scene_00001", "scene_00002"]
+    direct = generate_scene([5, 2], loop.scene_config(c))
+    got = MVSDataset(train / "scene_00002", num_views=2, augment=False)
+    assert len(got) == len(direct.images)
+    from cider_pipeline.io.pfm import read_pfm
+    assert (read_pfm(train / "scene_00002" / "depths" / "00000001.pfm") == direct.depths[1]).all()
+    # a run that grows reads the whole cache every epoch, not only its first num_scenes
+    loop.main(tmp_path / "run", "tiny", iterations=4, num_scenes=1, grow_scenes=3, seed=5, progress=False)
+    log = [json.loads(ln) for ln in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["scenes"] for r in log if "scenes" in r][0] == 3
+    assert loop.start_growing(train, dict(c, grow_scenes=0), seed=5) is None

@@ -49,6 +49,9 @@ from ..views import view_selection
 from . import textures as tx
 
 RIGS = ("ring", "hemisphere", "forward", "sideways")
+FAMILIES = ("room", "tabletop", "mixed")
+BACKGROUNDS = ("black", "white", "uniform", "room")   # of tabletop scenes
+LOOKS = ("tabletop", "all", "none")                    # families with the photo-like look
 SHAPES = ("box", "sphere", "ellipsoid", "cylinder", "cone", "torus", "deformed", "plate", "rod")
 _SHAPE_WEIGHTS = np.array([0.16, 0.1, 0.08, 0.12, 0.08, 0.1, 0.16, 0.1, 0.1])
 
@@ -77,6 +80,24 @@ class SceneConfig:
     depth_margins: tuple[float, float] = (0.9, 1.1)
     max_sources: int = 10             # per view in pairs
     num_threads: int = 0              # open3d ray casting threads (0: all)
+    # scene family: 'room', 'tabletop' or 'mixed' (tabletop with probability tabletop_share)
+    family: str = "room"
+    tabletop_share: float = 0.5
+    tabletop_objects: tuple[int, int] = (1, 3)              # inclusive
+    tabletop_fov_range: tuple[float, float] = (25.0, 50.0)  # horizontal, degrees
+    tabletop_ratio: tuple[float, float] = (1.3, 2.3)        # dmax/dmin of object + table, no margins
+    tabletop_backgrounds: tuple[str, ...] = BACKGROUNDS     # one drawn uniformly per scene
+    tabletop_photo_probability: float = 0.5  # photo texture per object / table (with texture_dir)
+    # photo-like look, for the families named by photo_look ('tabletop', 'all' or 'none')
+    photo_look: str = "tabletop"
+    specular_probability: float = 0.5  # per object: a Blinn-Phong highlight
+    specular_strength: tuple[float, float] = (0.0, 0.5)
+    shininess: tuple[float, float] = (10.0, 80.0)
+    look_light_motion: float = 0.1    # max light motion per view, relative to camera distance
+    look_exposure: float = 0.09       # max |log gain| per view, on top of `exposure`
+    jpeg_probability: float = 0.5     # per scene: every view JPEG encoded and decoded
+    jpeg_quality: tuple[int, int] = (50, 95)
+    vignetting: float = 0.25          # max relative falloff at the image corners (per scene)
 
     def validate(self) -> None:
         if self.num_views < 2:
@@ -89,6 +110,18 @@ class SceneConfig:
             raise ValueError(f"bad num_objects range {self.num_objects}")
         if self.supersample < 1:
             raise ValueError("supersample must be >= 1")
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        if not 0.0 <= self.tabletop_share <= 1.0:
+            raise ValueError("tabletop_share must be in [0, 1]")
+        if self.tabletop_objects[0] < 1 or self.tabletop_objects[1] < self.tabletop_objects[0]:
+            raise ValueError(f"bad tabletop_objects range {self.tabletop_objects}")
+        if not self.tabletop_backgrounds or any(b not in BACKGROUNDS for b in self.tabletop_backgrounds):
+            raise ValueError(f"tabletop_backgrounds must be some of {BACKGROUNDS}")
+        if not 1.0 < self.tabletop_ratio[0] <= self.tabletop_ratio[1]:
+            raise ValueError(f"bad tabletop_ratio range {self.tabletop_ratio}")
+        if self.photo_look not in LOOKS:
+            raise ValueError(f"photo_look must be one of {LOOKS}, got {self.photo_look!r}")
 
 
 @dataclass
@@ -99,6 +132,7 @@ class Scene:
     depth_ranges: list[tuple[float, float]]
     pairs: list[list[tuple[int, float]]]      # pairs[ref] = [(src, score), ...] best first
     info: dict = field(default_factory=dict)
+    backgrounds: list[np.ndarray] | None = None  # HxW bool, True = background hit; None: room
 
 
 @dataclass
@@ -108,6 +142,8 @@ class SceneObject:
     ``to_texture`` (4x4) maps world points to the texture frame; ``texture_scale`` is its
     linear scale (texture units per world unit).  ``smooth``: interpolate vertex normals for
     shading (spheres, tori...); otherwise the triangle normal is used (boxes, cylinders).
+    ``specular`` > 0 adds a Blinn-Phong highlight of that strength and exponent ``shininess``;
+    ``unlit`` objects show their albedo times the light colour, without shading or shadows.
     """
 
     vertices: np.ndarray
@@ -116,6 +152,9 @@ class SceneObject:
     to_texture: np.ndarray = field(default_factory=lambda: np.eye(4))
     smooth: bool = False
     name: str = ""
+    specular: float = 0.0
+    shininess: float = 30.0
+    unlit: bool = False
 
     @property
     def texture_scale(self) -> float:
@@ -147,6 +186,9 @@ class Renderer:
                 o3d.core.Tensor(np.asarray(ob.triangles, dtype=np.uint32)))
             assert gid == i  # geometry ids are given in order of addition
             self.normals.append(ob.vertex_normals() if ob.smooth else None)
+        self.specular = np.array([ob.specular for ob in self.objects], dtype=np.float64)
+        self.shininess = np.array([ob.shininess for ob in self.objects], dtype=np.float64)
+        self.unlit = np.array([ob.unlit for ob in self.objects], dtype=bool)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict:
         rays = np.empty(dirs.shape[:-1] + (6,), dtype=np.float32)
@@ -230,6 +272,11 @@ class Renderer:
         ln = to_light / np.maximum(np.linalg.norm(to_light, axis=1, keepdims=True), 1e-20)
         lam = np.clip(np.einsum("ij,ij->i", n, ln), 0.0, None)
         lam *= np.einsum("ij,ij->i", fnn, ln) > 0  # the light is behind the (flat) surface
+        unlit = self.unlit[g] if self.unlit.any() else None
+        if unlit is not None:
+            lam[unlit] = 0.0
+        ks = self.specular[g] if self.specular.any() else None
+        lam_unshadowed = lam.copy() if ks is not None else None
         if shadows and np.any(lam > 0):
             lit = np.nonzero(lam > 0)[0]
             eps = 1e-4 * np.maximum(z[lit], 1e-12)
@@ -242,11 +289,21 @@ class Renderer:
         colour = np.asarray(light.get("colour", (1.0, 1.0, 1.0)))
         shading = light["ambient"] + light["diffuse"] * lam
         rgb[idx] = albedo * shading[:, None] * colour
+        if ks is not None:  # Blinn-Phong: half vector of the light and the view direction
+            sp = np.nonzero((ks > 0) & (lam > 0))[0]
+            h = ln[sp] - dn[sp]
+            h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-20)
+            nh = np.clip(np.einsum("ij,ij->i", n[sp], h), 0.0, None)
+            spec = ks[sp] * nh ** self.shininess[g[sp]] * (lam[sp] / lam_unshadowed[sp])
+            rgb[idx[sp]] += (light["diffuse"] * spec)[:, None] * colour
+        if unlit is not None:
+            rgb[idx[unlit]] = albedo[unlit] * colour
         return rgb.reshape(shape + (3,))
 
     def render(self, camera: Camera, light: dict, shadows: bool = True,
-               supersample: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """Linear RGB (H, W, 3) float and depth (H, W) float32 (0 = nothing hit)."""
+               supersample: int = 1, with_ids: bool = False):
+        """Linear RGB (H, W, 3) float and depth (H, W) float32 (0 = nothing hit); with
+        ``with_ids`` also the geometry id (H, W) of the centre rays (>= len(objects): none)."""
         d = self.camera_rays(camera)[0]
         hits = self.cast(camera.center, d)
         depth = self._depth(camera, d, hits)
@@ -257,6 +314,8 @@ class Renderer:
             offs = [((i + 0.5) / s, (j + 0.5) / s) for j in range(s) for i in range(s)]
             ds = self.camera_rays(camera, offs)
             rgb = self.shade(camera, ds, self.cast(camera.center, ds), light, shadows, s).mean(axis=0)
+        if with_ids:
+            return rgb, depth.astype(np.float32), hits["geometry_ids"].astype(np.int64)
         return rgb, depth.astype(np.float32)
 
 
@@ -485,8 +544,9 @@ def finish_image(rgb: np.ndarray, rng: np.random.Generator, config: SceneConfig)
 
 # --- view selection and depth ranges --------------------------------------------------------------
 
-def depth_range_of(depth: np.ndarray, percentiles=(0.0, 100.0), margins=(0.9, 1.1)):
-    z = depth[depth > 0]
+def depth_range_of(depth: np.ndarray, percentiles=(0.0, 100.0), margins=(0.9, 1.1), mask=None):
+    """Percentiles of the valid depth (within ``mask`` if given) times the margins."""
+    z = depth[(depth > 0) & mask] if mask is not None else depth[depth > 0]
     if z.size == 0:
         raise CiderError("rendered view has no valid depth")
     lo, hi = np.percentile(z, percentiles)
@@ -544,20 +604,101 @@ def _light(rng, cameras, lo, hi) -> dict:
             "distance": D}
 
 
+def _child_seed(seed, key: int) -> np.random.SeedSequence:
+    """A stream of its own for ``seed`` (child ``key`` of its SeedSequence)."""
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, key), pool_size=ss.pool_size)
+
+
+class PhotoLook:
+    """The photo-like appearance of one scene, drawn from a stream of its own (so turning it
+    on or off leaves the geometry, textures and the other appearance draws as they are).
+
+    Per scene: JPEG quality (or none), vignetting strength, specular objects; per view (when
+    ``appearance_changes``): a light offset within a ball of radius ``look_light_motion``
+    (relative to the camera distance) and an exposure gain.
+    """
+
+    def __init__(self, rng: np.random.Generator, config: SceneConfig):
+        self.rng = rng
+        self.config = config
+        n = config.num_views
+        self.jpeg_quality = (int(rng.integers(config.jpeg_quality[0], config.jpeg_quality[1] + 1))
+                             if rng.random() < config.jpeg_probability else None)
+        self.vignetting = float(rng.uniform(0.0, config.vignetting))
+        if config.appearance_changes:
+            self.gains = np.exp(rng.uniform(-config.look_exposure, config.look_exposure, n))
+            d = rng.normal(size=(n, 3))
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            self.light_offsets = d * rng.random((n, 1))
+        else:
+            self.gains = np.ones(n)
+            self.light_offsets = np.zeros((n, 3))
+        W, H = config.width, config.height
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        r2 = ((u - 0.5 * W) ** 2 + (v - 0.5 * H) ** 2) / (0.25 * (W * W + H * H))
+        self.vignette = 1.0 - self.vignetting * r2
+
+    def with_specular(self, objects: list[SceneObject]) -> list[SceneObject]:
+        c = self.config
+        out = []
+        for ob in objects:
+            if self.rng.random() < c.specular_probability:
+                ob = dataclasses.replace(ob, specular=float(self.rng.uniform(*c.specular_strength)),
+                                         shininess=float(self.rng.uniform(*c.shininess)))
+            out.append(ob)
+        return out
+
+    def linear(self, rgb: np.ndarray, view: int) -> np.ndarray:
+        return rgb * (self.gains[view] * self.vignette)[..., None]
+
+    def encode(self, img: np.ndarray) -> np.ndarray:
+        if self.jpeg_quality is None:
+            return img
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]),
+                               [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+    def info(self, objects: list[SceneObject]) -> dict:
+        return {"jpeg_quality": self.jpeg_quality, "vignetting": self.vignetting,
+                "specular": [ob.specular for ob in objects]}
+
+
 def generate_scene(seed, config: SceneConfig | None = None) -> Scene:
     """A random scene and its views; identical for the same ``seed`` (int, sequence of ints,
-    ``np.random.SeedSequence``) and config."""
+    ``np.random.SeedSequence``) and config.
+
+    The main stream ``default_rng(seed)`` draws the scene; family 'mixed' draws the family
+    from child stream 7 of the seed and the photo-like look from child stream 11, so a room
+    scene of 'mixed' is the room scene of family 'room' (same seed, config otherwise equal).
+    """
     config = config or SceneConfig()
     config.validate()
+    family = config.family
+    if family == "mixed":
+        choice = np.random.default_rng(_child_seed(seed, 7)).random()
+        family = "tabletop" if choice < config.tabletop_share else "room"
     rng = np.random.default_rng(seed)
     photos = tx.PhotoLibrary(config.texture_dir) if config.texture_dir else None
     if photos is not None and not len(photos):
         raise CiderError(f"{config.texture_dir}: no images found for photo textures")
+    look = None
+    if config.photo_look == "all" or (config.photo_look == family == "tabletop"):
+        look = PhotoLook(np.random.default_rng(_child_seed(seed, 11)), config)
+    if family == "tabletop":
+        return tabletop_scene(rng, config, photos, look)
+    return room_scene(rng, config, photos, look)
+
+
+def room_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None) -> Scene:
+    """Objects at random poses inside a textured room that encloses the cameras."""
     rig = config.rig if config.rig != "random" else RIGS[int(rng.integers(len(RIGS)))]
     K = _intrinsics(rng, config)
     cams = make_rig(rig, config.num_views, K, config.width, config.height, rng)
     count = int(rng.integers(config.num_objects[0], config.num_objects[1] + 1))
     objects = place_objects(rng, count, cams, photos)
+    if look is not None:
+        objects = look.with_specular(objects)
     # the room encloses the cameras and the objects with a random margin on every side
     centers = np.array([c.center for c in cams])
     lo = np.minimum(centers.min(axis=0), -1.3) - rng.uniform(0.4, 3.0, 3)
@@ -579,28 +720,333 @@ def generate_scene(seed, config: SceneConfig | None = None) -> Scene:
     renderer = Renderer(objects, config.num_threads)
 
     images, depths = [], []
-    for cam in cams:
+    for k, cam in enumerate(cams):
         lv = dict(light)
         if config.appearance_changes:
             jitter = rng.normal(0, config.light_jitter * light["distance"] * scale, 3)
+            if look is not None:
+                jitter = jitter + look.light_offsets[k] * config.look_light_motion * light["distance"] * scale
             lv["position"] = np.clip(light["position"] + jitter, lo + 1e-3 * scale, hi - 1e-3 * scale)
         rgb, depth = renderer.render(cam, lv, shadows=config.shadows, supersample=config.supersample)
-        images.append(finish_image(rgb, rng, config))
+        if look is not None:
+            rgb = look.linear(rgb, k)
+        img = finish_image(rgb, rng, config)
+        images.append(look.encode(img) if look is not None else img)
         depths.append(depth)
     ranges = [depth_range_of(d, config.depth_percentiles, config.depth_margins) for d in depths]
     cams = [dataclasses.replace(c, depth_range=r) for c, r in zip(cams, ranges)]
     pairs = select_pairs(depths, cams, config.max_sources)
-    info = {"rig": rig, "scale": scale, "num_objects": len(objects) - 6,
+    info = {"family": "room", "rig": rig, "scale": scale, "num_objects": len(objects) - 6,
             "shapes": [ob.name for ob in objects[:-6]],
             "textures": [ob.texture.kind for ob in objects]}
+    if look is not None:
+        info.update(look.info(objects[:-6]))
     return Scene(images, depths, cams, ranges, pairs, info)
+
+
+# --- tabletop scenes -----------------------------------------------------------------------------
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def tabletop_objects(rng: np.random.Generator, count: int, photos: tx.PhotoLibrary | None,
+                     photo_probability: float = 0.5) -> list[SceneObject]:
+    """``count`` shapes (fewer if they do not fit) resting on the plane z = 0, centred on the
+    origin:
+    upright (turned about z) or at random orientations, side by side or stacked on an earlier
+    one (the lowest vertex on the highest vertex of that object under its footprint)."""
+    objects, radii, xys = [], [], []
+    for i in range(count):
+        kind = SHAPES[int(rng.choice(len(SHAPES), p=_SHAPE_WEIGHTS / _SHAPE_WEIGHTS.sum()))]
+        V, T, smooth = make_shape(kind, rng)
+        size = rng.uniform(0.3, 0.6)
+        R = _rot_z(rng.uniform(0, 2 * np.pi)) if rng.random() < 0.6 else tx.random_rotation(rng)
+        Vr = (V * size) @ R.T
+        r = float(np.linalg.norm(Vr[:, :2], axis=1).max())
+        if objects and rng.random() < 0.3:  # stacked on object j
+            j = int(rng.integers(len(objects)))
+            xy = xys[j] + rng.normal(0, 0.03, 2)
+            Vj = objects[j].vertices
+            under = np.linalg.norm(Vj[:, :2] - xy, axis=1) <= r
+            bottom = float(Vj[under, 2].max() if np.any(under) else Vj[:, 2].max())
+        else:
+            for _try in range(30):
+                xy = rng.normal(0, 0.35, 2)
+                if all(np.linalg.norm(xy - q) >= r + rq for q, rq in zip(xys, radii)):
+                    break
+            else:
+                continue
+            bottom = 0.0
+        pos = np.array([xy[0], xy[1], bottom - Vr[:, 2].min()])
+        tex = tx.random_texture(rng, photos, photo_probability=photo_probability)
+        objects.append(SceneObject(Vr + pos, T, tex, _texture_frame(R, pos, size), smooth, name=kind))
+        radii.append(r)
+        xys.append(xy)
+    V = np.concatenate([ob.vertices for ob in objects])[:, :2]
+    shift = np.r_[-0.5 * (V.min(axis=0) + V.max(axis=0)), 0.0]  # the group centred at the origin
+    T = np.eye(4)
+    T[:3, 3] = -shift
+    return [dataclasses.replace(ob, vertices=ob.vertices + shift, to_texture=ob.to_texture @ T)
+            for ob in objects]
+
+
+class Table:
+    """A table top (box, ``name`` 'table') or turntable (disc) with its top face at z = 0
+    centred at the origin, ``thickness`` deep; its size (half width or radius) is chosen
+    later (:meth:`object`).  Textured, weakly so a quarter of the time."""
+
+    def __init__(self, rng: np.random.Generator, thickness: float, photos: tx.PhotoLibrary | None,
+                 photo_probability: float = 0.5):
+        self.name = "table" if rng.random() < 0.5 else "turntable"
+        self.aspect = rng.uniform(1.0, 1.3, 2)
+        self.rotation = _rot_z(rng.uniform(0, 2 * np.pi))
+        self.thickness = float(thickness)
+        self.texture = tx.random_texture(rng, photos, kind="weak" if rng.random() < 0.25 else None,
+                                         photo_probability=photo_probability)
+        A = np.eye(4)
+        A[:3, :3] = _rot_z(rng.uniform(0, 2 * np.pi)).T * rng.uniform(0.4, 1.5)
+        A[:3, 3] = rng.uniform(-5, 5, 3)
+        self.to_texture = A
+
+    def reach(self, xy: np.ndarray) -> np.ndarray:
+        """The smallest sizes at which the top face contains the points ``xy`` (N, 2)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self.name == "turntable":
+            return np.linalg.norm(xy, axis=1)
+        q = xy @ self.rotation[:2, :2]  # R^T xy: the table's own frame
+        return np.maximum(np.abs(q[:, 0]) / self.aspect[0], np.abs(q[:, 1]) / self.aspect[1])
+
+    def reach_to(self, origin: np.ndarray, direction: np.ndarray) -> float:
+        """The smallest size at which the ray hits the top face (inf if it misses z = 0)."""
+        if direction[2] >= -1e-12:
+            return float("inf")
+        X = origin + (-origin[2] / direction[2]) * direction
+        return float(self.reach(X[:2])[0])
+
+    def object(self, size: float) -> SceneObject:
+        G = o3d.geometry.TriangleMesh
+        h = self.thickness
+        if self.name == "table":
+            e = np.array([2 * size * self.aspect[0], 2 * size * self.aspect[1], h])
+            V, T = _legacy_arrays(G.create_box(*e))
+            V = (V - [e[0] / 2, e[1] / 2, h]) @ self.rotation.T
+        else:
+            V, T = _legacy_arrays(G.create_cylinder(radius=size, height=h, resolution=96, split=1))
+            V[:, 2] -= h / 2
+        return SceneObject(V, T, self.texture, self.to_texture, smooth=False, name=self.name)
+
+
+def _probe_rays(cam: Camera, steps: int = 32) -> np.ndarray:
+    """World directions (camera z = 1) through a coarse grid of image points, borders included."""
+    u, v = np.meshgrid(np.linspace(0, cam.width, steps + 1), np.linspace(0, cam.height, steps + 1))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
+    return (pix @ np.linalg.inv(cam.K).T) @ cam.R
+
+
+def _depth_ratio(cam: Camera, dirs: np.ndarray, t_objects: np.ndarray, table: Table, size: float) -> float:
+    """dmax/dmin of the nearest object or table-top (z = 0) hits of ``dirs``."""
+    C = cam.center
+    t = np.asarray(t_objects, dtype=np.float64).copy()
+    down = np.nonzero(dirs[:, 2] < -1e-12)[0]
+    tt = -C[2] / dirs[down, 2]
+    X = C + tt[:, None] * dirs[down]
+    on = table.reach(X[:, :2]) <= size
+    t[down[on]] = np.minimum(t[down[on]], tt[on])
+    t = t[np.isfinite(t) & (t > 0)]
+    return float(t.max() / t.min()) if t.size else 1.0
+
+
+def tabletop_directions(rng: np.random.Generator, n: int) -> tuple[str, np.ndarray]:
+    """Unit directions from the target to the cameras: a ring at one elevation or rows of a
+    hemisphere cap, 20-45 deg elevation, 5-15 deg between neighbouring views."""
+    step = np.radians(rng.uniform(5, 15))
+    a0 = rng.uniform(0, 2 * np.pi)
+    if rng.random() < 0.5 or n < 4:
+        rig = "ring"
+        elev = np.radians(rng.uniform(20, 45))
+        el = np.full(n, elev) + np.radians(rng.normal(0, 0.5, n))
+        az = a0 + np.arange(n) * step / np.cos(elev)
+    else:
+        rig = "cap"
+        rows = 2 if n < 9 else 3
+        rows = min(rows, 1 + int(np.radians(25) // step))
+        cols = int(np.ceil(n / rows))
+        e0 = rng.uniform(np.radians(20), np.radians(45) - (rows - 1) * step)
+        el, az = [], []
+        for j in range(rows):
+            e = e0 + j * step
+            for i in (range(cols) if j % 2 == 0 else range(cols - 1, -1, -1)):  # snake order
+                el.append(e)
+                az.append(a0 + (i + 0.5 * (j % 2)) * step / np.cos(e))
+        el = np.array(el[:n]) + np.radians(rng.normal(0, 0.5, n))
+        az = np.array(az[:n]) + np.radians(rng.normal(0, 0.5, n))
+    return rig, np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+
+
+def _tabletop_cameras(D, dirs, targets, rolls, K, W, H) -> list[Camera]:
+    cams = []
+    for k, (dv, tg, roll) in enumerate(zip(dirs, targets, rolls)):
+        c = tg + D * dv
+        R, _ = look_at(c, tg, np.array([0.0, 0.0, 1.0]))
+        R = _roll(R, roll)
+        cams.append(Camera(K=K, R=R, t=-R @ c, width=W, height=H, name=f"{k:08d}"))
+    return cams
+
+
+def _uniform_background(kind: str, rng: np.random.Generator, center, radius: float) -> SceneObject:
+    """A textureless, unlit dome (sphere) around the scene: near-black, bright or a colour."""
+    if kind == "black":
+        colour = rng.uniform(0.0, 0.04) * np.exp(rng.uniform(-0.2, 0.2, 3))
+    elif kind == "white":
+        colour = rng.uniform(0.8, 1.0) * np.exp(rng.uniform(-0.03, 0.03, 3))
+    else:
+        colour = tx.random_colour(rng, 0.15, 0.75)
+    V, T = _legacy_arrays(o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=12))
+    return SceneObject(V * radius + center, T, tx.UniformTexture(np.clip(colour, 0, 1)),
+                       smooth=False, name=f"background_{kind}", unlit=True)
+
+
+def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None) -> Scene:
+    """1-3 objects on a table or turntable before a background, seen from a ring or cap.
+
+    The camera distance frames the objects (35-75 % of the smaller half field of view), then
+    the table size is set (bisection) so that the largest dmax/dmin of object + table over
+    the views is a draw from ``tabletop_ratio`` (the distance too where the table size alone
+    cannot); the depth ranges come from the pixels that do not hit the background,
+    background pixels outside them get depth 0.
+    """
+    W, H, n = config.width, config.height, config.num_views
+    K = _intrinsics(rng, dataclasses.replace(config, fov_range=config.tabletop_fov_range))
+    count = int(rng.integers(config.tabletop_objects[0], config.tabletop_objects[1] + 1))
+    p_photo = config.tabletop_photo_probability
+    objects = tabletop_objects(rng, count, photos, p_photo)
+    if look is not None:
+        objects = look.with_specular(objects)
+    background = config.tabletop_backgrounds[int(rng.integers(len(config.tabletop_backgrounds)))]
+    Vo = np.concatenate([ob.vertices for ob in objects])
+    reach = float(np.linalg.norm(Vo[:, :2], axis=1).max())
+    # in a room the table is a block standing on the floor, before a dome a floating slab
+    thickness = rng.uniform(0.6, 1.5) * reach if background == "room" else rng.uniform(0.04, 0.25) * reach
+    table = Table(rng, thickness, photos, p_photo)
+    rig, dirs = tabletop_directions(rng, n)
+    target = np.array([*rng.normal(0, 0.05, 2), rng.uniform(0.3, 0.6) * Vo[:, 2].max()])
+    targets = target + rng.normal(0, 0.02, (n, 3))
+    rolls = np.radians(rng.normal(0, 2.0, n))
+    ratio = rng.uniform(*config.tabletop_ratio)
+    fill = rng.uniform(0.35, 0.75)  # of the smaller half field of view, by the objects
+    r_obj = float(np.linalg.norm(Vo - target, axis=1).max())
+    half_fov = np.arctan(0.5 * min(W / K[0, 0], H / K[1, 1]))
+    near = r_obj + 0.3
+    probe = Renderer(objects, config.num_threads)
+    hits = {}
+
+    def hits_at(D):
+        if D not in hits:
+            cams_ = _tabletop_cameras(D, dirs, targets, rolls, K, W, H)
+            rays = [_probe_rays(c) for c in cams_]
+            hits[D] = [(c, r, probe.cast(c.center, r)["t_hit"]) for c, r in zip(cams_, rays)]
+        return hits[D]
+
+    def worst(D, size):  # over the views, on a coarse grid of rays
+        return max(_depth_ratio(c, r, t, table, size) for c, r, t in hits_at(D))
+
+    def solve(f, lo, hi, target, increasing):  # f(x) = target in [lo, hi], geometric bisection
+        for _ in range(30):
+            mid = np.sqrt(lo * hi)
+            if (f(mid) > target) == increasing:
+                hi = mid
+            else:
+                lo = mid
+        return np.sqrt(lo * hi)
+
+    # framing first: the objects fill a part of the view; then the table size sets the ratio,
+    # mostly no larger than leaves background at the top of every view; the distance only
+    # where the smallest table gives too large a ratio or the largest one less than the least
+    D = max(near, r_obj / np.tan(fill * half_fov))
+    s_min, s_max = 1.05 * reach + 0.05, 4.0 * reach + 0.3
+    if rng.random() < 0.8:
+        s_top = min(table.reach_to(c.center, _probe_rays(c, 2)[1]) for c, _, _ in hits_at(D))
+        s_max = max(s_min, min(s_max, s_top))
+    least = config.tabletop_ratio[0]
+    if worst(D, s_min) > ratio:
+        size = s_min
+        D = solve(lambda x: worst(x, size), D, 200.0 * D, ratio, increasing=False)
+    elif worst(D, s_max) >= ratio:
+        size = solve(lambda x: worst(D, x), s_min, s_max, ratio, increasing=True)
+    else:
+        size = s_max
+        if worst(D, size) < least:
+            D = (solve(lambda x: worst(x, size), near, D, least, increasing=False)
+                 if worst(near, size) > least else near)
+    table = table.object(size)
+    cams = _tabletop_cameras(D, dirs, targets, rolls, K, W, H)
+    centers = np.array([c.center for c in cams])
+    el, az = np.radians(rng.uniform(35, 80)), rng.uniform(0, 2 * np.pi)
+    ambient = rng.uniform(0.2, 0.45)
+    light = {"position": target + D * rng.uniform(0.5, 1.2) * np.array(
+                 [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]),
+             "ambient": ambient, "diffuse": rng.uniform(0.95, 1.1) - ambient,
+             "colour": np.exp(rng.uniform(-0.04, 0.04, 3)), "shadow_transmission": rng.uniform(0.3, 0.6)}
+    if background == "room":
+        ext = np.r_[reach, reach, 0.0] * 2.5
+        lo = np.minimum(centers.min(axis=0), -ext) - rng.uniform(0.1, 0.6, 3) * D
+        hi = np.maximum(np.maximum(centers.max(axis=0), light["position"]), ext) + rng.uniform(0.1, 0.6, 3) * D
+        lo[2] = -thickness
+        back = room_objects(lo, hi, rng, photos)
+        light["position"] = np.clip(light["position"], lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo))
+    else:
+        lo = hi = None
+        back = [_uniform_background(background, rng, target, D * rng.uniform(3.0, 6.0))]
+    scale = float(np.exp(rng.uniform(np.log(config.scale_range[0]), np.log(config.scale_range[1]))))
+    everything = scaled_objects(objects + [table] + back, scale)
+    cams = [dataclasses.replace(c, t=c.t * scale) for c in cams]
+    light["position"] = light["position"] * scale
+    renderer = Renderer(everything, config.num_threads)
+    fg = np.arange(len(objects) + 1)
+
+    images, depths, backgrounds = [], [], []
+    for k, cam in enumerate(cams):
+        lv = dict(light)
+        if config.appearance_changes:
+            if look is not None:
+                jitter = look.light_offsets[k] * config.look_light_motion * D * scale
+            else:
+                jitter = rng.normal(0, config.light_jitter * D * scale, 3)
+            lv["position"] = light["position"] + jitter
+            if lo is not None:
+                lv["position"] = np.clip(lv["position"], (lo + 1e-3 * (hi - lo)) * scale, (hi - 1e-3 * (hi - lo)) * scale)
+        rgb, depth, ids = renderer.render(cam, lv, shadows=config.shadows, supersample=config.supersample,
+                                          with_ids=True)
+        if look is not None:
+            rgb = look.linear(rgb, k)
+        img = finish_image(rgb, rng, config)
+        images.append(look.encode(img) if look is not None else img)
+        depths.append(depth)
+        backgrounds.append(~np.isin(ids, fg))
+    ranges = [depth_range_of(d, config.depth_percentiles, config.depth_margins, ~b)
+              for d, b in zip(depths, backgrounds)]
+    for d, b, (dmin, dmax) in zip(depths, backgrounds, ranges):
+        d[b & ((d < dmin) | (d > dmax))] = 0.0
+    cams = [dataclasses.replace(c, depth_range=r) for c, r in zip(cams, ranges)]
+    pairs = select_pairs(depths, cams, config.max_sources)
+    info = {"family": "tabletop", "rig": rig, "background": background, "table": table.name,
+            "scale": scale, "num_objects": len(objects), "shapes": [ob.name for ob in objects],
+            "textures": [ob.texture.kind for ob in objects + [table] + back],
+            "table_top": 0.0, "object_bottoms": [float(ob.vertices[:, 2].min() * scale) for ob in objects],
+            "camera_distance": float(D * scale)}
+    if look is not None:
+        info.update(look.info(objects))
+    return Scene(images, depths, cams, ranges, pairs, info, backgrounds)
 
 
 # --- writing ---------------------------------------------------------------------------------
 
 def write_scene_mvsnet(scene: Scene, out_dir, extra_info: dict | None = None) -> Path:
     """Write ``images/NNNNNNNN.png``, ``cams/NNNNNNNN_cam.txt``, ``depths/NNNNNNNN.pfm``,
-    ``pair.txt`` and ``scene.json`` (written last) under ``out_dir``."""
+    ``masks/NNNNNNNN.png`` (255 = background; when the scene has backgrounds), ``pair.txt``
+    and ``scene.json`` (written last) under ``out_dir``."""
     out = Path(out_dir)
     for sub in ("images", "cams", "depths"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -609,6 +1055,10 @@ def write_scene_mvsnet(scene: Scene, out_dir, extra_info: dict | None = None) ->
         write_image(out / "images" / f"{i:08d}.png", img)
         write_cam(out / "cams" / cam_filename(i), cam.extrinsic, cam.K, dmin, dmax)
         write_pfm(out / "depths" / f"{i:08d}.pfm", depth)
+    if scene.backgrounds is not None:
+        (out / "masks").mkdir(parents=True, exist_ok=True)
+        for i, bg in enumerate(scene.backgrounds):
+            write_image(out / "masks" / f"{i:08d}.png", np.where(bg, 255, 0).astype(np.uint8))
     write_pair(out / "pair.txt", scene.pairs)
     info = dict(scene.info)
     info.update(extra_info or {})

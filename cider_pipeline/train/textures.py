@@ -5,6 +5,8 @@ surface parameterisation, so a surface point has the same albedo seen from every
 
 * solid textures (value-noise fBm, stripes, 3-D checkers, colour blobs, near-constant
   "weak" texture, repetitive dots/grids) are evaluated directly at the point;
+* a uniform colour (``UniformTexture``, the textureless backgrounds of tabletop scenes) is
+  not among the random kinds;
 * photo textures are mapped triplanarly (three planar projections blended by the normal).
 
 Each call also gets the *footprint* ``fw`` of the pixel on the surface (texture units per
@@ -250,6 +252,20 @@ class WeakTexture(Texture):
     def pattern(self, p, n, fw):
         v = self.noise(p, fw)
         return self.colour[None, :] * (1.0 + 2 * self.amplitude * (v - 0.5))[:, None]
+
+
+class UniformTexture(Texture):
+    """One constant colour, not drawn by :func:`random_texture`."""
+
+    kind = "uniform"
+
+    def __init__(self, colour):
+        self.detail = 0.0
+        self.detail_noise = None
+        self.colour = np.asarray(colour, dtype=np.float64).reshape(3)
+
+    def pattern(self, p, n, fw):
+        return np.broadcast_to(self.colour, (len(p), 3)).copy()
 
 
 class RepetitiveTexture(Texture):

@@ -623,8 +623,8 @@ class PhotoLook:
         self.rng = rng
         self.config = config
         n = config.num_views
-        self.jpeg_quality = (int(rng.integers(config.jpeg_quality[0], config.jpeg_quality[1] + 1))
-                             if rng.random() < config.jpeg_probability else None)
+        quality = int(rng.integers(config.jpeg_quality[0], config.jpeg_quality[1] + 1))
+        self.jpeg_quality = quality if rng.random() < config.jpeg_probability else None
         self.vignetting = float(rng.uniform(0.0, config.vignetting))
         if config.appearance_changes:
             self.gains = np.exp(rng.uniform(-config.look_exposure, config.look_exposure, n))

@@ -1,6 +1,7 @@
 """Synthetic scene generator: exact depth, photo-consistency, determinism, writing."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -16,7 +17,8 @@ from cider_pipeline.io.mvsnet import read_cam, read_pair
 from cider_pipeline.io.pfm import read_pfm
 from cider_pipeline.train import textures as tx
 from cider_pipeline.train.synthetic import (RIGS, Renderer, SceneConfig, SceneObject, generate_dataset,
-                                            generate_scene, quad, write_scene_mvsnet)
+                                            generate_scene, make_shape, quad, tabletop_objects,
+                                            write_scene_mvsnet)
 
 TINY = dict(width=128, height=96, num_views=3)
 
@@ -204,3 +206,135 @@ def test_write_and_generate_dataset_resume(tmp_path):
     # write_scene_mvsnet on its own
     out = write_scene_mvsnet(ref, tmp_path / "single")
     assert sorted(p.name for p in (out / "images").iterdir()) == ["00000000.png", "00000001.png"]
+
+
+# --- tabletop scenes and the photo-like look -----------------------------------------------------
+
+SMALL = dict(width=64, height=48, num_views=3)
+MARGIN = 1.1 / 0.9  # depth_margins of SceneConfig
+
+
+def _same(a, b) -> bool:
+    return (all(np.array_equal(x, y) for x, y in zip(a.images + a.depths, b.images + b.depths))
+            and all(np.array_equal(x.P, y.P) for x, y in zip(a.cameras, b.cameras))
+            and a.pairs == b.pairs and a.depth_ranges == b.depth_ranges)
+
+
+def test_tabletop_determinism_and_families():
+    cfg = SceneConfig(family="tabletop", **SMALL)
+    a, b, c = generate_scene(4, cfg), generate_scene(4, cfg), generate_scene(5, cfg)
+    assert _same(a, b) and not _same(a, c)
+    assert all(np.array_equal(x, y) for x, y in zip(a.backgrounds, b.backgrounds))
+    assert a.info["family"] == "tabletop" and 1 <= a.info["num_objects"] <= 3
+    # family 'room' is the default; 'mixed' draws the family apart from the scene's stream
+    room = generate_scene(4, SceneConfig(**SMALL))
+    assert room.backgrounds is None and room.info["family"] == "room"
+    assert _same(room, generate_scene(4, SceneConfig(family="room", **SMALL)))
+    assert _same(room, generate_scene(4, SceneConfig(family="mixed", tabletop_share=0.0, **SMALL)))
+    assert _same(a, generate_scene(4, SceneConfig(family="mixed", tabletop_share=1.0, **SMALL)))
+    fams = {generate_scene([0, i], SceneConfig(family="mixed", width=16, height=16, num_views=2)).info["family"]
+            for i in range(8)}
+    assert fams == {"room", "tabletop"}
+
+
+def test_tabletop_depth_ranges_are_dtu_like_and_exclude_the_background():
+    for seed in range(6):
+        s = generate_scene(seed, SceneConfig(family="tabletop", **SMALL))
+        for d, bg, (lo, hi) in zip(s.depths, s.backgrounds, s.depth_ranges):
+            assert 1.2 * MARGIN <= hi / lo <= 2.5 * MARGIN, (seed, hi / lo)
+            fg = d[~bg]
+            assert fg.size and np.all(fg > 0)  # object and table pixels all have depth
+            assert lo < fg.min() and fg.max() < hi
+            z = d[bg]
+            assert np.all((z == 0) | ((z >= lo) & (z <= hi)))  # background beyond the range: 0
+
+
+@pytest.mark.parametrize("kind", ["black", "white", "uniform"])
+def test_uniform_backgrounds_are_textureless(kind):
+    cfg = SceneConfig(family="tabletop", tabletop_backgrounds=(kind,), appearance_changes=False,
+                      vignetting=0.0, jpeg_probability=0.0, **SMALL)
+    s = generate_scene(3, cfg)
+    assert s.info["background"] == kind
+    for img, d, bg in zip(s.images, s.depths, s.backgrounds):
+        assert 0.05 < bg.mean() < 0.95
+        assert np.all(d[bg] == 0)  # the dome is far beyond the range
+        inner = cv2.erode(bg.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        px = img[inner].astype(float)
+        assert px.std(axis=0).max() < 1.0
+        assert np.abs(img[~bg].astype(float) - px.mean(axis=0)).max() > 20  # objects do differ
+        mean = px.mean() / 255
+        assert {"black": mean <= 0.05, "white": mean >= 0.78, "uniform": 0.1 < mean < 0.8}[kind]
+    room = generate_scene(3, dataclasses.replace(cfg, tabletop_backgrounds=("room",)))
+    assert max(img[bg].astype(float).std(axis=0).max() for img, bg in zip(room.images, room.backgrounds)) > 3
+
+
+def test_objects_rest_on_the_table():
+    touching = 0
+    for seed in range(10):
+        objects = tabletop_objects(np.random.default_rng(seed), 3, None)
+        bottoms = np.array([ob.vertices[:, 2].min() for ob in objects])
+        assert np.all(bottoms >= -1e-9)  # nothing sinks into the table top (z = 0)
+        assert np.min(np.abs(bottoms)) < 1e-9
+        touching += int(np.sum(np.abs(bottoms) < 1e-9))
+        tops = [ob.vertices[:, 2].max() for ob in objects]
+        for b in bottoms[np.abs(bottoms) > 1e-9]:  # stacked: on the top of another object
+            assert any(b <= t + 1e-9 for t in tops)
+    assert touching > 10
+    s = generate_scene(1, SceneConfig(family="tabletop", **SMALL))
+    assert np.min(np.abs(np.array(s.info["object_bottoms"]) - s.info["table_top"])) < 1e-9
+
+
+def test_jpeg_changes_the_image_a_little():
+    cfg = dict(family="tabletop", appearance_changes=False, **SMALL)
+    raw = generate_scene(2, SceneConfig(jpeg_probability=0.0, **cfg))
+    jpg = generate_scene(2, SceneConfig(jpeg_probability=1.0, **cfg))
+    assert raw.info["jpeg_quality"] is None and 50 <= jpg.info["jpeg_quality"] <= 95
+    for a, b in zip(raw.images, jpg.images):
+        assert not np.array_equal(a, b)
+        mse = np.mean((a.astype(float) - b) ** 2)
+        assert 10 * np.log10(255 ** 2 / mse) > 25
+    for a, b in zip(raw.depths, jpg.depths):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_specular_highlight_moves_between_views():
+    V, T, _ = make_shape("sphere", np.random.default_rng(0))
+    light = {"position": np.array([1.5, -3.0, 3.0]), "ambient": 0.2, "diffuse": 0.8}
+    K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    cams = []
+    for a in (-0.6, 0.6):
+        C = 4.0 * np.array([np.sin(a), -np.cos(a), 0.3])
+        R, t = look_at(C, np.zeros(3))
+        cams.append(Camera(K, R, t, 64, 48))
+
+    def brightest(specular):
+        ob = SceneObject(V, T, tx.UniformTexture([0.5, 0.5, 0.5]), smooth=True, specular=specular, shininess=40.0)
+        r = Renderer([ob])
+        pts = []
+        for cam in cams:
+            rgb, depth = r.render(cam, light)
+            i = np.unravel_index(np.argmax(rgb.sum(axis=-1)), depth.shape)
+            pts.append(cam.backproject(cam.pixel_grid()[i], depth[i]))
+        return np.linalg.norm(pts[0] - pts[1])
+
+    assert brightest(0.0) < 0.1  # Lambertian: the same surface point in both views
+    assert brightest(0.5) > 0.3  # the highlight moves over the surface
+
+
+def test_written_tabletop_scene_has_masks_and_reads(tmp_path):
+    from cider_pipeline.train.dataset import MVSDataset
+
+    s = generate_scene(0, SceneConfig(family="tabletop", tabletop_backgrounds=("black",), **SMALL))
+    out = write_scene_mvsnet(s, tmp_path / "scene_00000")
+    for i, bg in enumerate(s.backgrounds):
+        m = read_image(out / "masks" / f"{i:08d}.png")
+        m = m[..., 0] if m.ndim == 3 else m
+        np.testing.assert_array_equal(m == 255, bg)
+        assert set(np.unique(m)) <= {0, 255}
+    ds = MVSDataset(tmp_path, num_views=2, num_depths=8)
+    assert len(ds) == 3
+    item = ds[0]
+    assert item["images"].shape[0] == 2
+    assert 0 < float(item["mask"].float().mean()) < 1  # background without depth
+    room = generate_scene(0, SceneConfig(**SMALL))
+    assert not (write_scene_mvsnet(room, tmp_path / "room") / "masks").exists()

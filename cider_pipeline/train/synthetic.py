@@ -1,8 +1,29 @@
 """Synthetic multi-view-stereo training scenes, ray cast with open3d.
 
-A scene is a handful of textured objects (boxes, spheres, ellipsoids, cylinders, cones, tori,
-noise-displaced spheres, thin plates and rods) at random poses inside a textured room (six
-large quads: floor, ceiling, walls) that encloses the cameras, so every ray hits something.
+Two scene families (``SceneConfig.family``; ``mixed`` draws one per scene, tabletop with
+probability ``tabletop_share``, from a stream of its own so that its room scenes are those of
+family ``room`` for the same seed):
+
+* ``room``: a handful of textured objects (boxes, spheres, ellipsoids, cylinders, cones, tori,
+  noise-displaced spheres, thin plates and rods) at random poses inside a textured room (six
+  large quads: floor, ceiling, walls) that encloses the cameras, so every ray hits something;
+  rigs ``SceneConfig.rig``: ``ring`` (DTU-like arc around the scene at one elevation),
+  ``hemisphere`` (random views on a spherical cap, looking at the centre), ``forward`` (moving
+  towards the scene, street/corridor-like), ``sideways`` (translating sideways, looking ahead
+  or converging), or ``random`` (one of them per scene); horizontal field of view in
+  ``fov_range``.
+* ``tabletop`` (DTU / Middlebury-like): 1-3 of the same shapes resting on a table top (box)
+  or turntable (disc), side by side or stacked, textured (the table weakly so a quarter of the
+  time); cameras on a ring or in rows of a hemisphere cap at 20-45 deg elevation, 5-15 deg
+  apart, field of view in ``tabletop_fov_range``; a background that is a near-black (albedo
+  0-0.04), bright (0.8-1) or uniform-colour dome far behind, unlit and textureless, or a
+  textured room (the table then a block standing on its floor).  The camera distance frames
+  the objects and the table size (or, failing that, the distance) makes dmax/dmin of object +
+  table a draw from ``tabletop_ratio`` (1.3-2.3), or less (not under its low end) where a
+  table that large would hide the background at the top of a view (4 scenes in 5).  Depth ranges come from the pixels that do
+  not hit the background; background pixels outside them get depth 0; ``Scene.backgrounds``
+  flags the background pixels of every view.
+
 Scenes are built in normalised units (objects within about 1.5 of the origin) and then scaled
 by a random factor (``SceneConfig.scale_range``) so that depth ranges differ across scenes.
 
@@ -10,19 +31,22 @@ Rendering (``Renderer.render``): one ray per pixel *through the pixel centre* (p
 ``u = c + 0.5, v = r + 0.5``, the convention of :mod:`cider_pipeline.geometry`), the hit point
 ``X = C + t_hit * d`` and depth ``z`` of X in the camera frame (not the ray length).  Colour is
 albedo from a view-independent 3-D texture (:mod:`.textures`) times Lambertian shading by a
-point light (with hard shadows) plus ambient.  Per view, when ``appearance_changes`` is on,
-the light moves a little, and exposure, white balance, a slight Gaussian blur and sensor noise
-vary; all are mild so that matching stays possible.
+point light (with hard shadows) plus ambient, and a Blinn-Phong highlight on objects with
+``specular`` > 0; ``unlit`` objects (the domes) show their albedo.  Per view, when
+``appearance_changes`` is on, the light moves a little (1 % of the camera distance), and
+exposure (+-5 %), white balance, a slight Gaussian blur and sensor noise vary; all are mild so
+that matching stays possible.
 
-Camera rigs (``SceneConfig.rig``): ``ring`` (DTU-like arc around the scene at one elevation),
-``hemisphere`` (random views on a spherical cap, looking at the centre), ``forward`` (moving
-towards the scene, street/corridor-like), ``sideways`` (translating sideways, looking ahead or
-converging), or ``random`` (one of them per scene).  Horizontal field of view in
-``fov_range``; one K per scene.
+The photo-like look (:class:`PhotoLook`; families named by ``photo_look``, by default
+tabletop scenes only) is drawn from a stream of its own: specular highlights on half of the
+objects (strength 0-0.5, shininess 10-80), light motion up to 10 % of the camera distance and
+a further exposure gain (in all up to +-15 %) per view, a vignette (up to 25 % at the corners)
+and, in half of the scenes, JPEG encoding at quality 50-95.
 
-Outputs: :class:`Scene` (images, depths with 0 = invalid, cameras, depth ranges, pairs),
-:func:`write_scene_mvsnet` (MVSNet layout) and :func:`generate_dataset` (many scenes,
-resumable, each scene written to a temporary folder then renamed).
+Outputs: :class:`Scene` (images, depths with 0 = invalid, cameras, depth ranges, pairs,
+backgrounds), :func:`write_scene_mvsnet` (MVSNet layout, plus ``masks/`` of the background)
+and :func:`generate_dataset` (many scenes, resumable, each scene written to a temporary
+folder then renamed).
 """
 from __future__ import annotations
 
@@ -914,8 +938,10 @@ def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: 
     The camera distance frames the objects (35-75 % of the smaller half field of view), then
     the table size is set (bisection) so that the largest dmax/dmin of object + table over
     the views is a draw from ``tabletop_ratio`` (the distance too where the table size alone
-    cannot); the depth ranges come from the pixels that do not hit the background,
-    background pixels outside them get depth 0.
+    cannot).  In 4 scenes in 5 the table is no larger than leaves background at the top
+    centre of every view; where that gives a smaller ratio, it is kept unless under the low
+    end of ``tabletop_ratio``.  The depth ranges come from the pixels that do not hit the
+    background, background pixels outside them get depth 0.
     """
     W, H, n = config.width, config.height, config.num_views
     K = _intrinsics(rng, dataclasses.replace(config, fov_range=config.tabletop_fov_range))

@@ -170,6 +170,11 @@ def test_textures_fade_with_footprint_and_photos(tmp_path):
     write_image(tmp_path / "a.png", img)
     s = generate_scene(2, SceneConfig(width=32, height=32, num_views=2, texture_dir=str(tmp_path)))
     assert "photo" in s.info["textures"]
+    s = generate_scene(2, SceneConfig(family="tabletop", width=32, height=32, num_views=2, texture_dir=str(tmp_path),
+                                      tabletop_photo_probability=1.0))
+    assert s.info["textures"][:s.info["num_objects"]] == ["photo"] * s.info["num_objects"]
+    s = generate_scene(2, SceneConfig(family="tabletop", width=32, height=32, num_views=2))
+    assert "photo" not in s.info["textures"]
 
 
 def test_write_and_generate_dataset_resume(tmp_path):

@@ -20,9 +20,9 @@ family ``room`` for the same seed):
   textured room (the table then a block standing on its floor).  The camera distance frames
   the objects and the table size (or, failing that, the distance) makes dmax/dmin of object +
   table a draw from ``tabletop_ratio`` (1.3-2.3), or less (not under its low end) where a
-  table that large would hide the background at the top of a view (4 scenes in 5).  Depth ranges come from the pixels that do
-  not hit the background; background pixels outside them get depth 0; ``Scene.backgrounds``
-  flags the background pixels of every view.
+  table that large would hide the background at the top of a view (4 scenes in 5).  Depth
+  ranges come from the pixels that do not hit the background; background pixels outside
+  them get depth 0; ``Scene.backgrounds`` flags the background pixels of every view.
 
 Scenes are built in normalised units (objects within about 1.5 of the origin) and then scaled
 by a random factor (``SceneConfig.scale_range``) so that depth ranges differ across scenes.
@@ -1042,7 +1042,8 @@ def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: 
                 jitter = rng.normal(0, config.light_jitter * D * scale, 3)
             lv["position"] = light["position"] + jitter
             if lo is not None:
-                lv["position"] = np.clip(lv["position"], (lo + 1e-3 * (hi - lo)) * scale, (hi - 1e-3 * (hi - lo)) * scale)
+                pad = 1e-3 * (hi - lo)
+                lv["position"] = np.clip(lv["position"], (lo + pad) * scale, (hi - pad) * scale)
         rgb, depth, ids = renderer.render(cam, lv, shadows=config.shadows, supersample=config.supersample,
                                           with_ids=True)
         if look is not None:

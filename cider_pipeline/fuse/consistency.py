@@ -79,6 +79,67 @@ class FusionResult:
     stats: dict = field(default_factory=dict)
     ref_views: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (P,) reference view (list position)
     loads: int = 0  # views read (a view read again after it was dropped counts again)
+    ref_pixels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (P,) flat reference pixel
+
+
+@dataclass(frozen=True)
+class Region:
+    """A part of space for :func:`fuse_streamed` (``region=``): a box ``run`` whose reference
+    pixels are fused and a box ``own`` inside it whose points are kept, each ``(lo, hi)`` of 3
+    world coordinates (a point X is inside when ``lo <= X < hi`` on every axis; +-inf for no
+    bound), and ``link``: a bound on the distance between the points of a reference pixel and of
+    a source pixel consistent with it (:func:`link_distance`).
+
+    With *dedup*, whether a pixel is still a reference depends on the points emitted before it,
+    and those outside ``run`` are not computed: a pixel within ``link`` of ``run``'s border may
+    have been used by one of them.  Such pixels start *perhaps used*; a candidate that is perhaps
+    used is *undecided*, and the source pixels of an undecided point become perhaps used in turn.
+    Every decision not marked undecided is the one a run over all of space makes, so the kept
+    points (``own``'s points whose decision is certain) are exactly its points there.
+    ``stats["undecided"]`` counts the pixels of ``own`` whose state (fused, or already fused)
+    could not be decided; where it is 0, the part is exact (else run it again with a larger
+    ``run``)."""
+
+    run: tuple
+    own: tuple
+    link: float
+
+    def inside(self, X: np.ndarray, box: tuple) -> np.ndarray:
+        """(N,) whether each column of the (3, N) points ``X`` lies in ``box``."""
+        lo, hi = box
+        ok = np.ones(X.shape[1], bool)
+        for j in range(3):
+            ok &= (X[j] >= lo[j]) & (X[j] < hi[j])
+        return ok
+
+    def near_border(self, X: np.ndarray) -> np.ndarray:
+        """(N,) whether each point lies within ``link`` of the border of ``run`` (a point of
+        another part may then have used it); +-inf sides have no border."""
+        lo, hi = self.run
+        near = np.zeros(X.shape[1], bool)
+        with np.errstate(invalid="ignore"):
+            for j in range(3):
+                near |= (X[j] - lo[j] <= self.link) | (hi[j] - X[j] <= self.link)
+        return near
+
+
+def link_distance(camera: Camera, max_depth: float, max_rel_depth_diff: float, max_reproj_error: float) -> float:
+    """An upper bound on ``|X_r - X_s|`` for a reference pixel of ``camera`` at depth at most
+    ``max_depth`` and a source pixel consistent with it (steps 2-3 of the module docstring).
+
+    The source point projects into the reference within ``e = max_reproj_error`` pixels of the
+    pixel centre ``c``, at a depth ``z`` with ``|z - d| < delta d`` (``delta =
+    max_rel_depth_diff``).  In the reference camera's frame ``X_r - X_s = K^-1 ([c, 1] (d - z) +
+    [c - c', 0] z)``, so ``|X_r - X_s| < d (rho delta + sigma e (1 + delta))``, with ``rho`` the
+    largest ``|K^-1 [u, v, 1]|`` over the image (at a corner) and ``sigma`` the spectral norm of
+    the upper-left 2x2 of ``K^-1``.  (The normal check only removes pairs.)  Padded by 0.1 %
+    against rounding."""
+    Ki = np.linalg.inv(camera.K)
+    corners = np.array([[u, v, 1.0] for u in (0, camera.width) for v in (0, camera.height)])
+    rho = float(np.max(np.linalg.norm(corners @ Ki.T, axis=1)))
+    sigma = float(np.linalg.norm(Ki[:2, :2], 2))
+    d = max_rel_depth_diff
+    return 1.001 * float(max_depth) * (rho * d + sigma * max_reproj_error * (1 + d))
 
 
 @dataclass
@@ -126,7 +187,8 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
                   sources: Sequence[Sequence[int]], resident: int, *, min_confidence: float = 0.8,
                   max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0, min_views: int = 3,
                   dedup: bool = True, max_normal_error: float | None = None,
-                  progress: Callable[[int], None] | None = None) -> FusionResult:
+                  progress: Callable[[int], None] | None = None, refs: Sequence[int] | None = None,
+                  region: Region | None = None) -> FusionResult:
     """Fuse the views ``0 .. len(shapes) - 1`` (view ``i``: an HxW depth map of ``shapes[i]``,
     its maps read by ``load(i)``) with at most ``resident`` views in memory at a time (at least
     a reference and its sources are).
@@ -145,37 +207,49 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     ``max_normal_error``: degrees, or None (no normal check).  ``progress(i)`` is called after
     reference view ``i``.
 
-    ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view (``per_view``): ``candidates`` (confident
-    pixels), ``already_fused`` (skipped by dedup), ``fused`` (points emitted with this view as
-    reference).
+    ``refs``: the reference views, ascending (default: all); the others are read only as
+    sources.  ``region`` (a :class:`Region`): only the reference pixels whose points lie in
+    ``region.run`` are fused and only the points in ``region.own`` kept, exactly as a run over
+    all of space makes them there where ``stats["undecided"]`` is 0 (see :class:`Region`); the
+    ``per_view`` statistics then count the pixels in ``region.own``.  With either, the earlier
+    views than a reference must be among ``refs`` wherever their points matter (as
+    :mod:`cider_pipeline.fuse.tiles` chooses them).
+
+    ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per
+    reference view, in order (``per_view``): ``candidates`` (confident pixels), ``already_fused``
+    (skipped by dedup), ``fused`` (points emitted with this view as reference).
     """
     n = len(shapes)
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
     min_cos_normal = _min_cos_normal(max_normal_error)
-    need = [[r] + [int(s) for s in sources[r]] for r in range(n)]
+    refs = list(range(n)) if refs is None else [int(r) for r in refs]
+    if any(b <= a for a, b in zip(refs, refs[1:])):
+        raise ValueError("fuse_streamed: refs must be ascending, without repeats")
+    need = [[r] + [int(s) for s in sources[r]] for r in refs]  # per position in refs
     capacity = min(n, max([resident] + [len(set(x)) for x in need]))
-    V = _Views(shapes, capacity)
-    uses: list[list[int]] = [[] for _ in range(n)]  # the references that need each view, in order
-    for r, x in enumerate(need):
+    V = _Views(shapes, capacity, region if dedup else None)
+    uses: list[list[int]] = [[] for _ in range(n)]  # the positions in refs that need each view, in order
+    for k, x in enumerate(need):
         for i in set(x):
-            uses[i].append(r)
+            uses[i].append(k)
+    m = len(refs)
 
-    out = {"points": [], "colors": [], "normals": [], "count": [], "ref": []}
+    out = {"points": [], "colors": [], "normals": [], "count": [], "ref": [], "pix": []}
     per_view, loads = [], 0
     with ThreadPoolExecutor(max_workers=THREADS) as pool:
         r = 0
-        while r < n:
+        while r < m:
             # the next references whose views fit in memory together
             want, end = set(need[r]), r + 1
-            while end < n and len(want | set(need[end])) <= capacity:
+            while end < m and len(want | set(need[end])) <= capacity:
                 want |= set(need[end])
                 end += 1
             missing = sorted(i for i in want if not V.resident(i))
 
             def next_use(i):
                 k = bisect.bisect_left(uses[i], end)
-                return uses[i][k] if k < len(uses[i]) else n
+                return uses[i][k] if k < len(uses[i]) else m
 
             V.make_room(len(missing), keep=want, next_use=next_use)
             maps = list(pool.map(lambda i: _prepared(load(i), shapes[i], i, min_confidence), missing))
@@ -185,11 +259,11 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
                 V.normals_at(np.concatenate([V.start(i) + np.flatnonzero(V.valid[V.start(i):V.start(i) + V.slot_size])
                                              for i in missing]), views=missing)
             loads += len(missing)
-            for ref in range(r, end):
-                per_view.append(_fuse_reference(V, pool, ref, need[ref][1:], min_views, dedup, max_reproj_error,
-                                                max_rel_depth_diff, min_cos_normal, out))
+            for k in range(r, end):
+                per_view.append(_fuse_reference(V, pool, refs[k], need[k][1:], min_views, dedup, max_reproj_error,
+                                                max_rel_depth_diff, min_cos_normal, out, region))
                 if progress is not None:
-                    progress(ref)
+                    progress(refs[k])
             r = end
 
     num_views = np.concatenate(out["count"]) if out["count"] else np.zeros(0, np.int32)
@@ -197,25 +271,39 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
-        "per_view": per_view,
+        "per_view": [{k: v for k, v in p.items() if k != "undecided"} for p in per_view],
     }
+    if region is not None:
+        stats["undecided"] = int(sum(p.get("undecided", 0) for p in per_view))
     if not out["points"]:
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views.astype(np.int32), stats, loads=loads)
     return FusionResult(np.concatenate(out["points"]), np.concatenate(out["colors"]), np.concatenate(out["normals"]),
-                        num_views.astype(np.int32), stats, np.concatenate(out["ref"]), loads)
+                        num_views.astype(np.int32), stats, np.concatenate(out["ref"]), loads,
+                        np.concatenate(out["pix"]))
 
 
 def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, dedup: bool, max_reproj_error: float,
-                    max_rel_depth_diff: float, min_cos_normal: float | None, out: dict) -> dict:
+                    max_rel_depth_diff: float, min_cos_normal: float | None, out: dict,
+                    region: Region | None = None) -> dict:
     """The points of reference view ``r`` (its sources ``src`` in memory), appended to ``out``;
-    returns the view's statistics."""
+    returns the view's statistics.  ``region``: see :class:`Region`."""
     H, W = V.shape[r]
     a = V.start(r)
     valid_r = V.valid[a:a + H * W]
     used_r = V.used[a:a + H * W]
-    flat_r = np.flatnonzero(valid_r & ~used_r)
-    already = int(np.count_nonzero(valid_r & used_r))
+    if region is None:
+        flat_r = np.flatnonzero(valid_r & ~used_r)
+        already = int(np.count_nonzero(valid_r & used_r))
+        stat = {"candidates": int(np.count_nonzero(valid_r))}
+    else:  # the candidates in region.run; the statistics of region.own
+        flat_v = np.flatnonzero(valid_r)
+        X_v = V.X[:, a + flat_v]
+        in_run, own_v, used_v = region.inside(X_v, region.run), region.inside(X_v, region.own), used_r[flat_v]
+        flat_r, own_r = flat_v[in_run & ~used_v], own_v[in_run & ~used_v]
+        maybe_r = V.maybe[a + flat_r] if V.maybe is not None else np.zeros(len(flat_r), bool)
+        already = int(np.count_nonzero(own_v & used_v))
+        stat = {"candidates": int(np.count_nonzero(own_v)), "undecided": int(np.count_nonzero(own_r & maybe_r))}
     g_r = a + flat_r
     N = len(flat_r)
     if src and N:
@@ -237,7 +325,7 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         cand = g_s = np.zeros(0, np.int64)
     # contributions of the kept points: pixel and point, the reference pixels first, then the
     # consistent source pixels in source order
-    if V.kernel is not None:  # the same, in one pass
+    if V.kernel is not None and region is None:  # the same, in one pass
         count, pix, pt = V.kernel.collect(cand, g_s, N, g_r, min_views, 0, dedup, V.used)
         nk = len(count)
     else:
@@ -249,10 +337,22 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         g_src = g_s[kept]
         pix = np.concatenate([g_r[keep], g_src])
         pt = np.concatenate([np.arange(nk), rank[cand[kept]]])
-        if dedup:
-            V.used[g_src] = True
-            V.used[g_r[keep]] = True
         count = count[keep].astype(np.int32)
+        if region is None:
+            if dedup:
+                V.used[g_src] = True
+                V.used[g_r[keep]] = True
+        else:
+            certain = ~maybe_r[keep]  # per kept point: emitted for certain, or undecided
+            if dedup:
+                V.used[pix[certain[pt]]] = True
+                if V.maybe is not None:
+                    V.maybe[pix[~certain[pt]]] = True
+            chosen = certain & own_r[keep]  # the points this part keeps
+            sel = chosen[pt]
+            pix, pt = pix[sel], (np.cumsum(chosen) - 1)[pt[sel]]
+            count = count[chosen]
+            nk = len(count)
     if nk:
         V.normals_at(pix, views=[r] + src)
         if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
@@ -272,7 +372,8 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         out["normals"].append(normals)
         out["count"].append(count)
         out["ref"].append(np.full(nk, r, np.int32))
-    return {"candidates": int(np.count_nonzero(valid_r)), "already_fused": already, "fused": nk}
+        out["pix"].append(pix[:nk] - a)  # the kept reference pixels come first
+    return {**stat, "already_fused": already, "fused": nk}
 
 
 # --- the rule: a block of reference pixels against the sources ------------------------------
@@ -330,7 +431,7 @@ class _Views:
     sentinel pixel at the end that is never valid: validity, *dedup*'s used flags, colours, and at
     valid pixels the back-projected world point (x, y, z) and the world normal (0 elsewhere)."""
 
-    def __init__(self, shapes: Sequence[tuple[int, int]], capacity: int):
+    def __init__(self, shapes: Sequence[tuple[int, int]], capacity: int, region: Region | None = None):
         self.shape = [tuple(int(x) for x in s) for s in shapes]
         self.slot_size = max([h * w for h, w in self.shape] + [1])
         total = capacity * self.slot_size + 1  # + the sentinel
@@ -353,6 +454,10 @@ class _Views:
         self.camera: dict[int, Camera] = {}
         self.proj: dict[int, np.ndarray] = {}
         self._used_of_dropped: dict[int, np.ndarray] = {}  # view -> its used flags, bit-packed
+        # with a Region and dedup: the pixels perhaps used by a point not known here (Region)
+        self.region = region
+        self.maybe = None if region is None else np.zeros(total, bool)
+        self._maybe_of_dropped: dict[int, np.ndarray] = {}
 
     def resident(self, i: int) -> bool:
         return self.offset[i] >= 0
@@ -374,6 +479,9 @@ class _Views:
         self._used_of_dropped[i] = np.packbits(self.used[a:a + size])
         self.valid[a:a + self.slot_size] = False
         self.used[a:a + self.slot_size] = False
+        if self.maybe is not None:
+            self._maybe_of_dropped[i] = np.packbits(self.maybe[a:a + size])
+            self.maybe[a:a + self.slot_size] = False
         self._have_normal[a:a + self.slot_size] = False
         for table in (self.depth, self.camera, self.proj):
             del table[i]
@@ -393,6 +501,12 @@ class _Views:
             self.used[a:a + size] = np.unpackbits(self._used_of_dropped.pop(i), count=size).astype(bool)
         self.color[:, a:a + size] = 128 if color is None else color.reshape(-1, 3).T
         self._fill(a, depth, valid, cam)
+        if self.maybe is not None:
+            if i in self._maybe_of_dropped:
+                self.maybe[a:a + size] = np.unpackbits(self._maybe_of_dropped.pop(i), count=size).astype(bool)
+            else:  # first read: the pixels near the region's border
+                flat = np.flatnonzero(valid.ravel())
+                self.maybe[a + flat] = self.region.near_border(self.X[:, a + flat])
 
     def _fill(self, a: int, depth: np.ndarray, valid: np.ndarray, cam: Camera) -> None:
         if self.kernel is not None:

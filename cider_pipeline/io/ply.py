@@ -69,15 +69,29 @@ def write_ply(path, points, colors=None, normals=None) -> None:
     colors = _as_n3(colors, np.uint8, "colors", n)
     normals = np.zeros((n, 3), np.float32) if normals is None else _as_n3(normals, np.float32, "normals", n)
 
-    rec = np.empty(n, dtype=[("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
-    rec["p"] = points
-    rec["n"] = normals
-    rec["c"] = colors
+    write_ply_chunks(path, n, [(points, colors, normals)])
+
+
+_RECORD = np.dtype([("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
+
+
+def write_ply_chunks(path, n: int, chunks) -> None:
+    """:func:`write_ply` of a cloud given in pieces: ``chunks`` yields ``(points, colors,
+    normals)`` (float32, uint8, float32, each (k, 3)), ``n`` points in all (checked), written as
+    they come, so that the cloud need not be in memory at once.  The same bytes as
+    :func:`write_ply` of the concatenation."""
     path = Path(path)
+    written = 0
     with atomic_path(path, suffix=".ply") as tmp:
         with open(tmp, "wb") as f:
             f.write(_EMPTY_HEADER.replace("element vertex 0", f"element vertex {n}").encode("ascii"))
-            f.write(rec.tobytes())
+            for points, colors, normals in chunks:
+                rec = np.empty(len(points), dtype=_RECORD)
+                rec["p"], rec["n"], rec["c"] = points, normals, colors
+                f.write(rec.tobytes())
+                written += len(points)
+            if written != n:
+                raise ValueError(f"write_ply_chunks: {written} points given, {n} declared")
 
 
 def _vertex_count(path: Path) -> int | None:

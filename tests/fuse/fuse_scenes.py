@@ -71,3 +71,54 @@ def plane_depth(cam, z=5.0):
 
 def radial_error(points):
     return np.abs(np.linalg.norm(points, axis=1) - RADIUS) / RADIUS
+
+
+def boxes_depth(cam, boxes, ground=0.0):
+    """Depth (HxW float32, 0 where a ray meets nothing) of the plane z = ``ground`` and the
+    axis-aligned ``boxes`` (each ``(lo, hi)``) at every pixel centre: the nearest hit, exactly."""
+    uv = cam.pixel_grid().reshape(-1, 2)
+    rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(cam.K).T @ cam.R  # depth 1
+    C = cam.center
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_best = np.where(rays[:, 2] < 0, (ground - C[2]) / rays[:, 2], np.inf)
+        for lo, hi in boxes:
+            t0 = (np.asarray(lo)[None] - C[None]) / rays
+            t1 = (np.asarray(hi)[None] - C[None]) / rays
+            near = np.nanmax(np.minimum(t0, t1), axis=1)
+            far = np.nanmin(np.maximum(t0, t1), axis=1)
+            hit = (near <= far) & (near > 0)
+            t_best = np.where(hit & (near < t_best), near, t_best)
+    d = np.where(np.isfinite(t_best) & (t_best > 0), t_best, 0.0)
+    return d.reshape(cam.height, cam.width).astype(np.float32)
+
+
+BOXES = [((-1.2, -0.9, 0.0), (-0.3, 0.1, 0.6)), ((0.2, 0.3, 0.0), (1.1, 1.0, 0.35)),
+         ((-0.2, -1.3, 0.0), (0.6, -0.5, 0.9))]
+
+
+def city_scene(n=24, W=48, H=36, k=6, noise=0.002, seed=0):
+    """A ground plane with three boxes seen from ``n`` cameras above it (a wavy grid, tilted
+    toward the centre), depth with relative noise ``noise``, random colours, random confidences,
+    and as sources the ``k`` nearest cameras: (cameras, depths, confs, colors, sources)."""
+    rng = np.random.default_rng(seed)
+    f = 1.1 * W
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    side = int(np.ceil(np.sqrt(n)))
+    cams = []
+    for i in range(n):
+        gx, gy = (i % side) / max(1, side - 1) - 0.5, (i // side) / max(1, side - 1) - 0.5
+        C = np.array([3.0 * gx + 0.1 * np.sin(5 * i), 3.0 * gy, 2.6 + 0.3 * np.cos(3 * i)])
+        target = np.array([0.6 * gx, 0.6 * gy, 0.0])
+        R, t = look_at(C, target, up=[0.0, 1.0, 0.0])
+        cams.append(Camera(K, R, t, W, H, name=f"v{i}"))
+    depths, confs, colors = [], [], []
+    for c in cams:
+        d = boxes_depth(c, BOXES)
+        d = (d * (1 + noise * rng.standard_normal(d.shape))).astype(np.float32)
+        depths.append(d)
+        confs.append(np.where(rng.random(d.shape) < 0.9, 1.0, 0.5).astype(np.float32))
+        colors.append(rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+    centres = np.array([c.center for c in cams])
+    sources = [[int(j) for j in np.argsort(np.linalg.norm(centres - centres[i], axis=1), kind="stable")[1:k + 1]]
+               for i in range(n)]
+    return cams, depths, confs, colors, sources

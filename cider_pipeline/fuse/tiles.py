@@ -1,0 +1,287 @@
+"""Fusion in parts of space (tiles): each part an independent task, the parts' points together
+exactly the points of one run over all of space (:func:`~cider_pipeline.fuse.consistency.fuse_streamed`),
+the same bytes in the same order.
+
+Why a plain partition is not enough: with *dedup* a pixel that contributed to a fused point is
+not a reference later, so whether a pixel is fused depends on the points of the views before
+it, and through them on other pixels, in chains.  What makes an exact partition possible:
+
+- whether a reference pixel has enough consistent sources does not depend on dedup (used pixels
+  remain evidence), and within one reference view the candidates are chosen before any of its
+  points marks a pixel: a pixel is fused iff it has enough consistent sources and no point of
+  an earlier reference view used it;
+- a point uses only pixels near it: a consistent source pixel's point lies within the *link
+  distance* ``L`` of the reference pixel's
+  (:func:`~cider_pipeline.fuse.consistency.link_distance`: 1 % depth and 1 px make it about
+  2 % of the depth), so dependence is local, though it can chain.
+
+The scheme:
+
+1. :func:`survey`: one pass over the views' depth maps: each view's box of back-projected
+   points and its largest depth, hence ``L`` (the largest over the views) and the scene's box;
+2. :func:`plan`: the scene's box cut into a grid of tiles; a tile *owns* the points whose
+   reference pixel's back-projected point lies in it (the outer tiles reach to infinity, so
+   every point has exactly one owner);
+3. :func:`fuse_tile`: fusion of the reference pixels in the tile grown by a margin (the
+   views whose boxes meet it are the references; their sources are read whole, so every count
+   is exact), tracking which decisions could depend on points outside
+   (:class:`~cider_pipeline.fuse.consistency.Region`: pixels within ``L`` of the grown box's
+   border may have been used from outside, and the doubt travels along the used-by links).
+   Only the tile's own points whose decision is certain are kept; where any of the tile's own
+   pixels is undecided, the margin is doubled and the tile run again (a side of the grown box
+   past the scene's box has nothing beyond it and counts as no border, so this ends);
+4. :func:`merge`: the tiles' points in the one-piece order (reference view, then pixel).
+
+The tiles are independent: run one after another (bounded memory: a tile's views and points)
+or as cluster tasks (:mod:`cider_pipeline.fuse.cluster`).  Without dedup no decision depends on
+another and the first margin always suffices.
+"""
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from .consistency import (THREADS, FusionResult, Region, ViewMaps, _backproject, _valid_map, fuse_streamed,
+                          link_distance)
+
+#: the first margin of a tile, in link distances; doubled while the tile has undecided pixels
+FIRST_MARGIN_LINKS = 4.0
+#: relative padding of the views' boxes (they are found with numpy, the tile runs may use the
+#: compiled kernel: the same bytes, padded all the same)
+_PAD = 1e-9
+
+
+@dataclass
+class Survey:
+    """The views' extents: ``lo``, ``hi`` (n, 3) the box of each view's back-projected valid
+    pixels (NaN for a view without one), ``max_depth`` (n,), ``link`` (n,) the link distance of
+    each view as a reference."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    max_depth: np.ndarray
+    link: np.ndarray
+
+    @property
+    def has_pixels(self) -> np.ndarray:
+        return ~np.isnan(self.lo[:, 0])
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The scene's box: of every view's valid pixels' points."""
+        has = self.has_pixels
+        if not has.any():
+            return np.zeros(3), np.zeros(3)
+        return self.lo[has].min(axis=0), self.hi[has].max(axis=0)
+
+
+@dataclass(frozen=True)
+class Tile:
+    """Tile ``index`` of the grid: it owns the points in ``[lo, hi)`` (+-inf at the grid's outer sides)."""
+
+    index: int
+    lo: tuple
+    hi: tuple
+
+
+@dataclass
+class Plan:
+    """The tiles, the link distance ``link``, the scene's box (``scene_lo``, ``scene_hi``) and the grid's shape."""
+
+    tiles: list[Tile]
+    link: float
+    scene_lo: tuple
+    scene_hi: tuple
+    grid: tuple
+
+
+@dataclass
+class TileResult:
+    """One tile's points (its own, in the one-piece order), ``ref_views`` / ``ref_pixels`` their
+    reference view and flat pixel, ``per_view`` ``{view: {candidates, already_fused, fused}}``
+    of its own pixels, the ``margin`` that sufficed and the ``tries`` (1 + the times it grew)."""
+
+    index: int
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+    num_views: np.ndarray
+    ref_views: np.ndarray
+    ref_pixels: np.ndarray
+    per_view: dict = field(default_factory=dict)
+    margin: float = 0.0
+    tries: int = 1
+    loads: int = 0
+
+
+def survey(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], *, min_confidence: float,
+           max_rel_depth_diff: float, max_reproj_error: float) -> Survey:
+    """One pass over the views (``load(i)``; colours are not read): the extents of :class:`Survey`."""
+    n = len(shapes)
+    lo, hi = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+    max_depth, link = np.zeros(n), np.zeros(n)
+
+    def one(i):
+        m = load(i)
+        depth = np.ascontiguousarray(m.depth, dtype=np.float32)
+        valid = _valid_map(depth, None if m.conf is None else np.asarray(m.conf), min_confidence, m.mask)
+        rows, cols = np.nonzero(valid)
+        if not rows.size:
+            return
+        d = depth[rows, cols].astype(np.float64)
+        X = np.stack(_backproject(m.camera, cols + 0.5, rows + 0.5, d))
+        pad = _PAD * (1.0 + np.abs(X).max())
+        lo[i], hi[i] = X.min(axis=1) - pad, X.max(axis=1) + pad
+        max_depth[i] = float(d.max())
+        link[i] = link_distance(m.camera, max_depth[i], max_rel_depth_diff, max_reproj_error)
+
+    with ThreadPoolExecutor(max_workers=THREADS) as pool:
+        list(pool.map(one, range(n)))
+    return Survey(lo, hi, max_depth, link)
+
+
+def grid_for(count: int, extent: Sequence[float]) -> tuple[int, int, int]:
+    """A grid of at least ``count`` tiles over a box of ``extent``: the axis whose cells are the
+    longest is cut once more until there are enough (4 on a square: 2x2x1; 9: 3x3x1)."""
+    if count < 1:
+        raise ValueError(f"tiles: need at least 1 tile, got {count}")
+    cuts = [1, 1, 1]
+    ext = [max(float(e), 0.0) for e in extent]
+    while math.prod(cuts) < count:
+        j = max(range(3), key=lambda k: (ext[k] / cuts[k], -k))
+        cuts[j] += 1
+    return tuple(cuts)
+
+
+def plan(s: Survey, grid: tuple[int, int, int]) -> Plan:
+    """The tiles of a ``grid`` (cells along x, y, z) over the scene's box of ``s``."""
+    if len(grid) != 3 or any(int(g) < 1 for g in grid):
+        raise ValueError(f"tiles: the grid must be 3 positive counts, got {grid}")
+    lo, hi = s.box()
+    edges = []
+    for j in range(3):
+        e = np.linspace(lo[j], hi[j], int(grid[j]) + 1)
+        e[0], e[-1] = -np.inf, np.inf
+        edges.append(e)
+    tiles = []
+    for ix in range(grid[0]):
+        for iy in range(grid[1]):
+            for iz in range(grid[2]):
+                tiles.append(Tile(len(tiles), (float(edges[0][ix]), float(edges[1][iy]), float(edges[2][iz])),
+                                  (float(edges[0][ix + 1]), float(edges[1][iy + 1]), float(edges[2][iz + 1]))))
+    link = float(s.link.max()) if len(s.link) else 0.0
+    return Plan(tiles, link, tuple(float(x) for x in lo), tuple(float(x) for x in hi), tuple(int(g) for g in grid))
+
+
+def run_box(p: Plan, tile: Tile, margin: float) -> tuple[tuple, tuple]:
+    """The tile grown by ``margin``; a side past the scene's box becomes +-inf (nothing lies beyond it)."""
+    lo = tuple(-np.inf if tile.lo[j] - margin < p.scene_lo[j] else tile.lo[j] - margin for j in range(3))
+    hi = tuple(np.inf if tile.hi[j] + margin > p.scene_hi[j] else tile.hi[j] + margin for j in range(3))
+    return lo, hi
+
+
+def references(s: Survey, box: tuple[tuple, tuple]) -> list[int]:
+    """The views with a valid pixel whose point may lie in ``box``."""
+    lo, hi = np.asarray(box[0]), np.asarray(box[1])
+    meets = s.has_pixels & np.all(s.hi >= lo, axis=1) & np.all(s.lo <= hi, axis=1)
+    return [int(i) for i in np.flatnonzero(meets)]
+
+
+def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
+              sources: Sequence[Sequence[int]], resident: int, *, dedup: bool = True, margin: float | None = None,
+              **rules) -> TileResult:
+    """The points ``tile`` owns, exactly as :func:`~cider_pipeline.fuse.consistency.fuse_streamed`
+    over all the views makes them (the same ``shapes``, ``load``, ``sources``, ``resident``,
+    ``dedup`` and ``rules``: min_confidence, max_rel_depth_diff, max_reproj_error, min_views,
+    max_normal_error).  ``margin``: the first margin (default :data:`FIRST_MARGIN_LINKS` link
+    distances); doubled until no pixel of the tile is undecided."""
+    margin = FIRST_MARGIN_LINKS * p.link if margin is None else float(margin)
+    margin = max(margin, 1e-12)
+    tries, loads = 0, 0
+    while True:
+        tries += 1
+        box = run_box(p, tile, margin)
+        refs = references(s, box)
+        region = Region(run=box, own=(tile.lo, tile.hi), link=p.link)
+        r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
+        loads += r.loads
+        if r.stats["undecided"] == 0:
+            break
+        if all(math.isinf(x) for x in box[0] + box[1]):  # cannot happen: nothing lies outside all of space
+            raise RuntimeError(f"fuse_tile: tile {tile.index} undecided over all of space")
+        margin *= 2
+    per_view = {v: st for v, st in zip(refs, r.stats["per_view"]) if st["candidates"]}
+    return TileResult(tile.index, r.points, r.colors, r.normals, r.num_views, r.ref_views, r.ref_pixels,
+                      per_view, margin, tries, loads)
+
+
+def merge(parts: Sequence, n_views: int, chunk_points: int = 1 << 20) -> Iterable[tuple]:
+    """The points of ``parts`` (each with ``points``, ``colors``, ``normals``, ``num_views``,
+    ``ref_views``, ``ref_pixels``, in the one-piece order within the part; arrays or memory maps)
+    in the one-piece order: by reference view, then pixel.  Yields ``(points, colors, normals,
+    num_views, ref_views, ref_pixels)`` chunks of runs of reference views, about ``chunk_points`` points each, so only a
+    chunk is in memory at once."""
+    bounds = [np.searchsorted(np.asarray(q.ref_views), np.arange(n_views + 1)) for q in parts]
+    per_view = np.sum([b[1:] - b[:-1] for b in bounds], axis=0) if parts else np.zeros(n_views, np.int64)
+    r = 0
+    while r < n_views:
+        end, size = r, 0
+        while end < n_views and (end == r or size + per_view[end] <= chunk_points):
+            size += per_view[end]
+            end += 1
+        if size:
+            take = [(q, b[r], b[end]) for q, b in zip(parts, bounds) if b[end] > b[r]]
+            ref = np.concatenate([np.asarray(q.ref_views[a:b]) for q, a, b in take]).astype(np.int64)
+            pix = np.concatenate([np.asarray(q.ref_pixels[a:b]) for q, a, b in take]).astype(np.int64)
+            order = np.lexsort((pix, ref))
+            if len(order) > 1 and np.any((ref[order][1:] == ref[order][:-1]) & (pix[order][1:] == pix[order][:-1])):
+                raise ValueError("merge: a reference pixel is in two parts")
+            yield tuple(np.concatenate([np.asarray(getattr(q, k)[a:b]) for q, a, b in take])[order]
+                        for k in ("points", "colors", "normals", "num_views", "ref_views", "ref_pixels"))
+        r = end
+
+
+def merged_stats(parts: Sequence[TileResult], n_views: int) -> dict:
+    """``per_view`` (a list over the views: the sums of the tiles' own statistics),
+    ``num_points`` and ``views_histogram``, as :func:`fuse_streamed`'s stats."""
+    per_view = [{"candidates": 0, "already_fused": 0, "fused": 0} for _ in range(n_views)]
+    hist: dict[int, int] = {}
+    for q in parts:
+        for v, st in q.per_view.items():
+            for k in per_view[int(v)]:
+                per_view[int(v)][k] += int(st[k])
+        ks, cnt = np.unique(np.asarray(q.num_views), return_counts=True)
+        for a, b in zip(ks, cnt):
+            hist[int(a)] = hist.get(int(a), 0) + int(b)
+    return {"num_points": int(sum(hist.values())), "views_histogram": dict(sorted(hist.items())),
+            "per_view": per_view}
+
+
+def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], sources: Sequence[Sequence[int]],
+               resident: int, grid: tuple[int, int, int] | int, *, dedup: bool = True, **rules) -> FusionResult:
+    """:func:`fuse_streamed` (same arguments) in the tiles of ``grid`` (cells along x, y, z, or a
+    count for :func:`grid_for`), one after another, in memory: the same points in the same
+    order.  ``stats`` also has ``tiles``: per tile its ``margin``, ``tries`` and points."""
+    rules_survey = {k: rules[k] for k in ("max_rel_depth_diff", "max_reproj_error") if k in rules}
+    s = survey(shapes, load, min_confidence=rules.get("min_confidence", 0.8),
+               max_rel_depth_diff=rules_survey.get("max_rel_depth_diff", 0.01),
+               max_reproj_error=rules_survey.get("max_reproj_error", 1.0))
+    if isinstance(grid, int):
+        lo, hi = s.box()
+        grid = grid_for(grid, hi - lo)
+    p = plan(s, grid)
+    parts = [fuse_tile(p, s, t, shapes, load, sources, resident, dedup=dedup, **rules) for t in p.tiles]
+    n = len(shapes)
+    chunks = list(merge(parts, n))
+    stats = merged_stats(parts, n)
+    stats["tiles"] = [{"index": q.index, "margin": q.margin, "tries": q.tries, "points": len(q.points)} for q in parts]
+    if not chunks:
+        z = np.zeros((0, 3), np.float32)
+        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), np.zeros(0, np.int32), stats,
+                            loads=sum(q.loads for q in parts))
+    pts, col, nrm, cnt, ref, pix = (np.concatenate([c[k] for c in chunks]) for k in range(6))
+    return FusionResult(pts, col, nrm, cnt.astype(np.int32), stats, ref.astype(np.int32),
+                        sum(q.loads for q in parts), pix.astype(np.int64))

@@ -1,0 +1,137 @@
+"""Fusion in tiles (cider_pipeline.fuse.tiles): the tiles' points together are the one-piece
+run's, the same bytes in the same order, on a scene of planes and boxes whose tiles cut through
+surfaces; a partition without the margin logic is not."""
+import numpy as np
+import pytest
+
+from cider_pipeline.fuse import kernel, tiles
+from cider_pipeline.fuse.consistency import Region, ViewMaps, fuse_streamed, link_distance
+from cider_pipeline.geometry import Camera
+from cider_pipeline.io.ply import write_ply
+
+from fuse_scenes import city_scene
+
+FIELDS = ("points", "colors", "normals", "num_views", "ref_views", "ref_pixels")
+
+
+@pytest.fixture(scope="module")
+def city():
+    cams, depths, confs, colors, sources = city_scene(n=24)
+    shapes = [d.shape for d in depths]
+
+    def load(i):
+        return ViewMaps(depths[i], confs[i], cams[i], colors[i])
+
+    return shapes, load, sources
+
+
+def assert_same(a, b):
+    for k in FIELDS:
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+        assert getattr(a, k).dtype == getattr(b, k).dtype, k
+
+
+@pytest.mark.parametrize("grid", [(2, 2, 1), (3, 3, 1), (2, 2, 2)])
+def test_tiles_give_the_one_piece_ply_bytes(city, grid, tmp_path):
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes))
+    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid)
+    assert len(one.points) > 5000
+    assert_same(one, tiled)
+    assert tiled.stats["per_view"] == one.stats["per_view"]
+    assert tiled.stats["views_histogram"] == one.stats["views_histogram"]
+    write_ply(tmp_path / "one.ply", one.points, one.colors, one.normals)
+    write_ply(tmp_path / "tiled.ply", tiled.points, tiled.colors, tiled.normals)
+    assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "tiled.ply").read_bytes()
+    # the cuts go through the surfaces: at least four tiles hold points (2x2x2: the boxes' tops above)
+    assert sum(t["points"] > 0 for t in tiled.stats["tiles"]) >= 4
+
+
+def test_a_partition_without_the_margin_logic_differs(city):
+    """Each tile fused alone (its own pixels the only references, no doubt tracked): points at
+    the borders come out twice (the pixels a neighbour's point used are fused again) and some
+    are lost (a pixel used here by a point that the one-piece run does not emit)."""
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes))
+    s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
+    p = tiles.plan(s, (3, 3, 1))
+    naive = []
+    for t in p.tiles:
+        box = (t.lo, t.hi)
+        naive.append(fuse_streamed(shapes, load, sources, len(shapes), refs=tiles.references(s, box),
+                                   region=Region(run=box, own=box, link=0.0)))
+    assert sum(len(r.points) for r in naive) != len(one.points)
+    keys = {(int(r), int(q)) for x in naive for r, q in zip(x.ref_views, x.ref_pixels)}
+    one_keys = {(int(r), int(q)) for r, q in zip(one.ref_views, one.ref_pixels)}
+    assert keys - one_keys and one_keys - keys
+
+
+def test_a_margin_too_small_is_detected_and_grown(city):
+    """From a margin of almost nothing the tiles find their pixels undecided and grow it until
+    they are exact; with one link distance some still are undecided."""
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes))
+    s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
+    p = tiles.plan(s, (3, 3, 1))
+    t = p.tiles[4]  # the centre tile: borders on four sides
+    box = tiles.run_box(p, t, p.link)
+    r = fuse_streamed(shapes, load, sources, len(shapes), refs=tiles.references(s, box),
+                      region=Region(run=box, own=(t.lo, t.hi), link=p.link))
+    assert r.stats["undecided"] > 0
+    parts = [tiles.fuse_tile(p, s, t, shapes, load, sources, len(shapes), margin=1e-6) for t in p.tiles]
+    assert max(q.tries for q in parts) > 5
+    merged = [np.concatenate([c[k] for c in tiles.merge(parts, len(shapes))]) for k in range(6)]
+    for k, a in zip(FIELDS, merged):
+        assert np.array_equal(a, getattr(one, k)), k
+
+
+def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch):
+    """Views dropped and read again keep their doubt as they keep their used pixels; the numpy
+    code gives the same points."""
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1)))
+    monkeypatch.setattr(kernel, "KERNEL", None)
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1)))
+
+
+def test_without_dedup_the_first_margin_suffices(city):
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes), dedup=False)
+    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 3, 1), dedup=False)
+    assert_same(one, tiled)
+    assert all(t["tries"] == 1 for t in tiled.stats["tiles"])
+
+
+def test_the_link_distance_bounds_the_farthest_consistent_pair():
+    """A reference pixel at the image corner at depth d, a source point 0.9999 px from it
+    (outward) and 0.9999 % deeper: just consistent, and the distance between them is within the
+    bound, and the bound within 25 % of it."""
+    f, W, H, d = 50.0, 40, 30, 5.0
+    cam = Camera(np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]]), np.eye(3), np.zeros(3), W, H)
+    L = link_distance(cam, d, 0.01, 1.0)
+    Ki = np.linalg.inv(cam.K)
+    c = np.array([0.5, 0.5])
+    X_r = Ki @ np.array([*c, 1.0]) * d
+    out = (c - [W / 2, H / 2]) / np.linalg.norm(c - [W / 2, H / 2])  # away from the centre
+    z = d * (1 + 0.009999)
+    X_s = Ki @ np.array([*(c + 0.9999 * out), 1.0]) * z
+    dist = np.linalg.norm(X_s - X_r)
+    assert dist < L < 1.25 * dist  # the two terms are near orthogonal: their norms add up to more
+
+
+def test_region_boxes_and_borders():
+    reg = Region(run=((-1.0, -np.inf, -np.inf), (1.0, np.inf, 2.0)), own=((0, 0, 0), (1, 1, 1)), link=0.1)
+    X = np.array([[0.0, 0.95, -0.95, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1e9, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.95]])
+    assert reg.inside(X, reg.run).tolist() == [True, True, True, True, False, True]
+    assert reg.inside(X, reg.own).tolist() == [True, True, False, False, False, False]
+    assert reg.near_border(X).tolist() == [False, True, True, False, True, True]
+
+
+def test_grid_for_cuts_the_longest_cells():
+    assert tiles.grid_for(4, (2.0, 2.0, 0.5)) == (2, 2, 1)
+    assert tiles.grid_for(9, (2.0, 2.0, 0.5)) == (3, 3, 1)
+    assert tiles.grid_for(2, (1.0, 3.0, 0.5)) == (1, 2, 1)
+    assert tiles.grid_for(1, (1.0, 1.0, 1.0)) == (1, 1, 1)
+    with pytest.raises(ValueError):
+        tiles.grid_for(0, (1.0, 1.0, 1.0))

@@ -225,7 +225,7 @@ def _run_depth(out, o, overwrite):
                       cluster=cluster)
 
 
-def _run_fuse(out, o, overwrite, output=None):
+def _run_fuse(out, o, overwrite, output=None, tiles=None, cluster=None):
     with signals_held():
         from cider_pipeline import fuse
 
@@ -233,7 +233,7 @@ def _run_fuse(out, o, overwrite, output=None):
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
                      max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"),
                      output=output, overwrite=overwrite,
-                     masks=o.get("masks"))
+                     masks=o.get("masks"), tiles=tiles, cluster=cluster)
 
 
 def _report_sfm(s):
@@ -305,6 +305,11 @@ def _report_fuse(s):
     if hist:
         click.echo("  points by number of consistent views: " +
                    ", ".join(f"{k}: {v}" for k, v in sorted(hist.items(), key=lambda kv: int(kv[0]))))
+    t = s.get("tiles")
+    if t and not s.get("skipped"):
+        where = f" on the cluster ({s['cluster']['workers']} workers)" if s.get("cluster") else ""
+        click.echo(f"  in {t['count']} tiles ({'x'.join(str(g) for g in t['grid'])}){where}, "
+                   f"{t['resumed']} kept from an interrupted run; the widest margin {t['margin_links']} link distances")
 
 
 @cli.command()
@@ -350,17 +355,31 @@ def depth(out, overwrite, **o):
 @fuse_options
 @click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP)
 @click.option("--output", type=click.Path(), default=None, help="PLY path (default OUT/fused.ply).")
+@click.option("--tiles", metavar="N|AxB[xC]", default=None,
+              help="Fuse in tiles of space, one after another: about N tiles, or a grid of AxB (x, y) or AxBxC; "
+                   "the same PLY bytes as one piece, memory of a tile's views and points. An interrupted run "
+                   "resumes with the tiles not done. See docs/CLUSTER.md.")
+@click.option("--cluster", metavar="ray[=ADDRESS]", default=None,
+              help="Fuse the tiles as tasks of a Ray cluster: 'ray' starts one on this machine, 'ray=HOST:PORT' "
+                   "joins a running one (the workspace on storage every node sees, at the same path; needs "
+                   "cider-mvs[cluster]); --tiles defaults to 2 per worker. The same PLY bytes.")
+@click.option("--workers", type=int, default=None,
+              help="With --cluster: tiles fused at once (default: the cluster's CPUs / threads).")
 @click.option("--overwrite", is_flag=True, help="Fuse again even when the PLY is up to date.")
 @handle_errors
-def fuse(out, output, overwrite, **o):
+def fuse(out, output, overwrite, tiles, cluster, workers, **o):
     """Fuse the depth maps of the workspace OUT into a coloured point cloud (PLY).
 
     A pixel is kept when its confidence is at least --min-confidence and it is geometrically
     consistent (relative depth difference and reprojection error below the limits) in at
     least --min-views views, the reference view itself counted.
     """
+    with signals_held():
+        from cider_pipeline import depth_cluster
+
+    cluster = depth_cluster.parse_cluster(cluster, workers)
     with running(out, create=False):
-        _report_fuse(_run_fuse(out, o, overwrite, output))
+        _report_fuse(_run_fuse(out, o, overwrite, output, tiles=tiles, cluster=cluster))
 
 
 MESH_PRESET_HELP = ("Mesh preset: the Poisson grid's cells about 2 median point spacings wide and at most 200k "

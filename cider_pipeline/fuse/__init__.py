@@ -11,7 +11,11 @@ The stage (:func:`main`, ``cider fuse``), step by step:
    checked against the sources ``cider depth`` gave it; a view's depth, confidence, camera,
    mask and colours are read (in threads) when a reference needs them, and dropped when memory
    (:data:`RESIDENT_PIXELS`) is needed for others, so memory does not grow with the views;
-5. the PLY and the record are written.
+   with ``tiles`` (``cider fuse --tiles``) or a ``cluster`` (``--cluster ray``) space is cut
+   into tiles fused one by one or as cluster tasks (:mod:`cider_pipeline.fuse.tiles`: the same
+   PLY bytes), each tile's points kept in ``records/fuse-tiles/`` until all are done
+   (:mod:`cider_pipeline.fuse.parts`; an interrupted run resumes with the tiles not done);
+4. the PLY and the record are written.
 
 Where things are:
 
@@ -30,18 +34,20 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from tqdm import tqdm
 
 from .. import workspace as ws
-from ..geometry import camera_from_mvsnet
-from ..io import mvsnet
-from ..io.pfm import read_pfm, read_pfm_shape
-from ..io.ply import write_ply
-from ..raster import colors_of_view, find_masks, read_mask
+from ..io.pfm import read_pfm_shape
+from ..io.ply import write_ply, write_ply_chunks
+from ..raster import find_masks
 from ..stage import Stage, require_intact, resolve_preset, running
 from ..utils import CiderError, file_fingerprint
 from ..views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
-from .consistency import FusionResult, ViewMaps, fuse_streamed, fuse_views
+from . import parts as tile_parts
+from . import tiles as tiling
+from .consistency import FusionResult, fuse_streamed, fuse_views
 
 __all__ = ["FusionResult", "confs", "fuse_views", "main"]
 
@@ -87,7 +93,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
          max_reproj_error: float | None = None, min_source_score: float | None = None,
          max_normal_error: float | None = None, output=None,
-         overwrite: bool = False, progress: bool = True, masks=None) -> dict:
+         overwrite: bool = False, progress: bool = True, masks=None, tiles=None, cluster=None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
 
     Each view is checked against the sources ``cider depth`` gives it: those of ``pair.txt``
@@ -102,10 +108,21 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     neither fused nor used as evidence (COLMAP's ``StereoFusion.mask_path``).  Views without a
     mask are fused whole, with a warning.
 
+    ``tiles``: fuse in tiles of space, one after another (memory: a tile's views and points):
+    a count (about that many, :func:`~cider_pipeline.fuse.tiles.grid_for`), a grid ``(nx, ny,
+    nz)`` or its text (``"9"``, ``"3x3"``, ``"3x3x1"``, :func:`parse_tiles`).  ``cluster``: a
+    :class:`~cider_pipeline.depth_cluster.RayCluster`: the tiles run as its tasks (default
+    ``tiles``: 2 per worker).  Either way the PLY is the bytes of a run in one piece
+    (:mod:`cider_pipeline.fuse.tiles`), so the record does not tell them apart.
+
     Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
-    ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept).
+    ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
+    tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
+    ``max_tries``, ``margin_links``: the largest margin in link distances) and with a cluster
+    ``cluster`` (``workers``, ``wall_seconds``).
     """
+    grid_spec = parse_tiles(tiles) if tiles is not None else None
     t0 = time.time()
     root = Path(workspace_dir)
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
@@ -128,20 +145,27 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         if record is not None:
             return {**_summary_from_record(record), "skipped": True}
 
-        result = _fuse(root, present, mask_files, settings, progress)
-        if result.stats["num_points"] == 0:
+        extra = {}
+        if grid_spec is None and cluster is None:
+            result = _fuse(root, present, mask_files, settings, progress)
+            stats = result.stats
+            write_ply(output, result.points, result.colors, result.normals)
+        else:
+            stats, extra = _fuse_tiled(root, present, mask_files, settings, run.inputs, output, grid_spec, cluster,
+                                       progress)
+        if stats["num_points"] == 0:
             logger.warning("fusion kept no points; the PLY is empty (try a lower min_confidence or min_views)")
-        write_ply(output, result.points, result.colors, result.normals)
 
         summary = {
             "output": str(output),
-            "num_points": result.stats["num_points"],
-            "views_histogram": result.stats["views_histogram"],
+            "num_points": stats["num_points"],
+            "views_histogram": stats["views_histogram"],
             "num_views": len(present),
             "skipped_views": [v.name for v in missing],
             "time_s": round(time.time() - t0, 3),
             "settings": settings,
             "skipped": False,
+            **extra,
         }
         run.write_record(
             settings=run.settings,
@@ -150,8 +174,10 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
             output_fingerprint=file_fingerprint(output),
             outputs=run.fingerprints([output]),
             summary={**summary, "views_histogram": {str(k): n for k, n in summary["views_histogram"].items()}},
-            per_view={v.name: s for v, s in zip(present, result.stats["per_view"])},
+            per_view={v.name: s for v, s in zip(present, stats["per_view"])},
         )
+        if grid_spec is not None or cluster is not None:
+            tile_parts.remove_parts(root)  # the PLY and its record are written: the parts are done with
     logger.info("fused %d points from %d views into %s", summary["num_points"], len(present), output)
     return summary
 
@@ -216,40 +242,115 @@ def _fingerprints(root: Path, views: list[ws.View], mask_files: dict[str, Path])
     return inputs
 
 
-def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict,
-          progress: bool) -> FusionResult:
-    """Fuse the views (:func:`~cider_pipeline.fuse.consistency.fuse_streamed`), each read when a
-    reference needs it, at most :data:`RESIDENT_PIXELS` depth pixels of views in memory at once."""
+def parse_tiles(spec) -> int | tuple[int, int, int]:
+    """The tiles of ``--tiles``: a count (``4``, ``"9"``) or a grid (``"3x3"``, ``"2x2x2"``,
+    ``(3, 3, 1)``; x, y, z; z 1 when left out)."""
+    if isinstance(spec, int) and not isinstance(spec, bool):
+        parts = [spec]
+    elif isinstance(spec, (tuple, list)):
+        parts = list(spec)
+    else:
+        parts = str(spec).lower().split("x")
+    try:
+        nums = [int(p) for p in parts]
+    except (TypeError, ValueError):
+        raise CiderError(f"--tiles {spec}: give a count (e.g. 9) or a grid (e.g. 3x3 or 3x3x1)") from None
+    if not 1 <= len(nums) <= 3 or any(k < 1 for k in nums):
+        raise CiderError(f"--tiles {spec}: give a count (e.g. 9) or a grid (e.g. 3x3 or 3x3x1) of positive numbers")
+    return nums[0] if len(nums) == 1 else tuple(nums + [1] * (3 - len(nums)))
+
+
+def _fusion_inputs(root: Path, views: list[ws.View], settings: dict) -> tuple[list, list, int]:
+    """The views' depth shapes, their sources (positions in ``views``) and the views held in memory."""
     position = {v.index: i for i, v in enumerate(views)}
     shapes = [_depth_shape(root, v) for v in views]
-
-    def load(i):
-        v = views[i]
-        p = ws.depth_paths(root, v.index)
-        try:
-            depth, conf_map = read_pfm(p["depth"]), read_pfm(p["conf"])
-        except CiderError as e:
-            raise CiderError(f"{e}; rerun 'cider depth {root}' to make it again") from None
-        if depth.ndim != 2 or conf_map.shape != depth.shape:
-            raise CiderError(f"{p['conf']}: confidence {conf_map.shape} does not match depth {depth.shape}")
-        E, K, rng = mvsnet.read_cam(p["cam"])
-        cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
-        mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
-        return ViewMaps(depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam, p["color"]), mask)
-
     # the sources of pair.txt that `cider depth` would use (the same relative-score rule, up to
     # num_sources of them), among the views with depth maps
     sources = [[position[s] for s in select_sources(v.sources, len(v.sources), settings["min_source_score"])
                 if s in position][:settings["num_sources"]] for v in views]
     resident = max(1, RESIDENT_PIXELS // max(h * w for h, w in shapes))
+    return shapes, sources, resident
+
+
+def _rules(settings: dict) -> dict:
+    return {k: settings[k] for k in ("min_confidence", "max_rel_depth_diff", "max_reproj_error", "min_views",
+                                     "dedup", "max_normal_error")}
+
+
+def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict,
+          progress: bool) -> FusionResult:
+    """Fuse the views (:func:`~cider_pipeline.fuse.consistency.fuse_streamed`), each read when a
+    reference needs it, at most :data:`RESIDENT_PIXELS` depth pixels of views in memory at once."""
+    shapes, sources, resident = _fusion_inputs(root, views, settings)
+    load = tile_parts.WorkspaceMaps(root, views, mask_files)
     with tqdm(total=len(views), desc="fuse", unit="view", disable=not progress) as bar:
-        return fuse_streamed(shapes, load, sources, resident,
-                             min_confidence=settings["min_confidence"],
-                             max_rel_depth_diff=settings["max_rel_depth_diff"],
-                             max_reproj_error=settings["max_reproj_error"],
-                             min_views=settings["min_views"], dedup=settings["dedup"],
-                             max_normal_error=settings["max_normal_error"],
-                             progress=lambda i: bar.update(1))
+        return fuse_streamed(shapes, load, sources, resident, **_rules(settings), progress=lambda i: bar.update(1))
+
+
+def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict, inputs: dict,
+                output: Path, grid_spec, cluster, progress: bool) -> tuple[dict, dict]:
+    """Fuse in tiles (:mod:`cider_pipeline.fuse.tiles`), locally one after another or as the
+    ``cluster``'s tasks, and write the PLY from the tiles' parts; returns the stats (as
+    fuse_streamed's) and the summary's ``tiles`` (and ``cluster``)."""
+    shapes, sources, resident = _fusion_inputs(root, views, settings)
+    rules = _rules(settings)
+    t0 = time.perf_counter()
+    s = tiling.survey(shapes, tile_parts.WorkspaceMaps(root, views, mask_files, colors=False),
+                      min_confidence=rules["min_confidence"], max_rel_depth_diff=rules["max_rel_depth_diff"],
+                      max_reproj_error=rules["max_reproj_error"])
+    survey_s = time.perf_counter() - t0
+    lo, hi = s.box()
+
+    def make_job(workers: int | None):
+        spec = grid_spec if grid_spec is not None else 2 * (workers or 1)
+        grid = tiling.grid_for(spec, hi - lo) if isinstance(spec, int) else spec
+        p = tiling.plan(s, grid)
+        job = tile_parts.TileJob(str(root.resolve()), views, mask_files, shapes, sources, resident, rules, s, p,
+                                 tile_parts.job_key(settings, inputs, grid))
+        return job, [t.index for t in p.tiles if job.part(t.index).meta(verify=True) is None]
+
+    metas: dict[int, dict] = {}
+    extra = {}
+    if cluster is None:
+        job, todo = make_job(None)
+        with tqdm(total=len(todo), desc="fuse (tiles)", unit="tile", disable=not progress) as bar:
+            for i in todo:
+                metas[i] = tile_parts.run_tile(job, i)
+                bar.update()
+    else:
+        from . import cluster as fuse_cluster
+
+        job, todo, stats = fuse_cluster.run_tiles(cluster, make_job, lambda m: metas.__setitem__(m["index"], m),
+                                                  progress)
+        extra["cluster"] = stats
+    n = len(views)
+    for t in job.plan.tiles:
+        if t.index not in metas:
+            metas[t.index] = job.part(t.index).meta()
+    parts = [job.part(t.index) for t in job.plan.tiles]
+    total = sum(m["points"] for m in metas.values())
+    hist: dict[int, int] = {}
+
+    def chunks():
+        for c in tiling.merge(parts, n):
+            ks, cnt = np.unique(c[3], return_counts=True)
+            for a, b in zip(ks, cnt):
+                hist[int(a)] = hist.get(int(a), 0) + int(b)
+            yield c[0], c[1], c[2]
+
+    write_ply_chunks(output, total, chunks())
+    per_view = [{"candidates": 0, "already_fused": 0, "fused": 0} for _ in range(n)]
+    for m in metas.values():
+        for v, st in m["per_view"].items():
+            for k in per_view[int(v)]:
+                per_view[int(v)][k] += int(st[k])
+    link = job.plan.link
+    extra["tiles"] = {"grid": list(job.plan.grid), "count": len(job.plan.tiles),
+                      "resumed": len(job.plan.tiles) - len(todo),
+                      "max_tries": max(m["tries"] for m in metas.values()),
+                      "margin_links": round(max(m["margin"] for m in metas.values()) / link, 3) if link > 0 else 0.0,
+                      "survey_seconds": round(survey_s, 3)}
+    return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view}, extra
 
 
 def _depth_shape(root: Path, v: ws.View) -> tuple[int, int]:

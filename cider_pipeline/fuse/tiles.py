@@ -116,6 +116,15 @@ class TileResult:
     tries: int = 1
     loads: int = 0
 
+    def view_counts(self, n_views: int) -> np.ndarray:
+        """(n_views,) points per reference view."""
+        return np.bincount(np.asarray(self.ref_views, np.int64), minlength=n_views)[:n_views]
+
+    def rows(self, a: int, b: int) -> tuple:
+        """Points ``a .. b - 1``: (points, colors, normals, num_views, ref_views, ref_pixels)."""
+        return (self.points[a:b], self.colors[a:b], self.normals[a:b], self.num_views[a:b], self.ref_views[a:b],
+                self.ref_pixels[a:b])
+
 
 def survey(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], *, min_confidence: float,
            max_rel_depth_diff: float, max_reproj_error: float) -> Survey:
@@ -219,13 +228,15 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
 
 
 def merge(parts: Sequence, n_views: int, chunk_points: int = 1 << 20) -> Iterable[tuple]:
-    """The points of ``parts`` (each with ``points``, ``colors``, ``normals``, ``num_views``,
-    ``ref_views``, ``ref_pixels``, in the one-piece order within the part; arrays or memory maps)
-    in the one-piece order: by reference view, then pixel.  Yields ``(points, colors, normals,
-    num_views, ref_views, ref_pixels)`` chunks of runs of reference views, about ``chunk_points`` points each, so only a
-    chunk is in memory at once."""
-    bounds = [np.searchsorted(np.asarray(q.ref_views), np.arange(n_views + 1)) for q in parts]
-    per_view = np.sum([b[1:] - b[:-1] for b in bounds], axis=0) if parts else np.zeros(n_views, np.int64)
+    """The points of ``parts`` in the one-piece order: by reference view, then pixel.  A part is a
+    :class:`TileResult` or anything with ``view_counts(n_views)`` (its points per reference view)
+    and ``rows(a, b)`` (its points ``a .. b - 1`` as a tuple like :meth:`TileResult.rows`), its
+    points in the one-piece order within it.  Yields ``(points, colors, normals, num_views,
+    ref_views, ref_pixels)`` chunks of runs of reference views, about ``chunk_points`` points
+    each, so that only a chunk is in memory at once."""
+    counts = [np.asarray(q.view_counts(n_views), np.int64) for q in parts]
+    bounds = [np.concatenate([[0], np.cumsum(c)]) for c in counts]
+    per_view = np.sum(counts, axis=0) if parts else np.zeros(n_views, np.int64)
     r = 0
     while r < n_views:
         end, size = r, 0
@@ -233,14 +244,13 @@ def merge(parts: Sequence, n_views: int, chunk_points: int = 1 << 20) -> Iterabl
             size += per_view[end]
             end += 1
         if size:
-            take = [(q, b[r], b[end]) for q, b in zip(parts, bounds) if b[end] > b[r]]
-            ref = np.concatenate([np.asarray(q.ref_views[a:b]) for q, a, b in take]).astype(np.int64)
-            pix = np.concatenate([np.asarray(q.ref_pixels[a:b]) for q, a, b in take]).astype(np.int64)
+            pieces = [q.rows(int(b[r]), int(b[end])) for q, b in zip(parts, bounds) if b[end] > b[r]]
+            cols = [np.concatenate([x[k] for x in pieces]) for k in range(6)]
+            ref, pix = cols[4].astype(np.int64), cols[5].astype(np.int64)
             order = np.lexsort((pix, ref))
             if len(order) > 1 and np.any((ref[order][1:] == ref[order][:-1]) & (pix[order][1:] == pix[order][:-1])):
                 raise ValueError("merge: a reference pixel is in two parts")
-            yield tuple(np.concatenate([np.asarray(getattr(q, k)[a:b]) for q, a, b in take])[order]
-                        for k in ("points", "colors", "normals", "num_views", "ref_views", "ref_pixels"))
+            yield tuple(c[order] for c in cols)
         r = end
 
 

@@ -211,9 +211,9 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     sources.  ``region`` (a :class:`Region`): only the reference pixels whose points lie in
     ``region.run`` are fused and only the points in ``region.own`` kept, exactly as a run over
     all of space makes them there where ``stats["undecided"]`` is 0 (see :class:`Region`); the
-    ``per_view`` statistics then count the pixels in ``region.own``.  With either, the earlier
-    views than a reference must be among ``refs`` wherever their points matter (as
-    :mod:`cider_pipeline.fuse.tiles` chooses them).
+    ``per_view`` statistics then count the pixels in ``region.own``.  A view left out of
+    ``refs`` makes no points and so marks no pixel used: with dedup, leave out only views without
+    pixels in ``region.run`` (as :mod:`cider_pipeline.fuse.tiles` does).
 
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per
     reference view, in order (``per_view``): ``candidates`` (confident pixels), ``already_fused``

@@ -119,7 +119,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
     tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
-    ``max_tries``, ``margin_links``: the largest margin in link distances) and with a cluster
+    ``max_tries``, ``margin_links``: the largest margin in link distances, ``views_read``: by
+    all the tiles, a view read again counted again) and with a cluster
     ``cluster`` (``workers``, ``wall_seconds``).
     """
     grid_spec = parse_tiles(tiles) if tiles is not None else None
@@ -348,6 +349,7 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
     extra["tiles"] = {"grid": list(job.plan.grid), "count": len(job.plan.tiles),
                       "resumed": len(job.plan.tiles) - len(todo),
                       "max_tries": max(m["tries"] for m in metas.values()),
+                      "views_read": sum(m["loads"] for m in metas.values()),
                       "margin_links": round(max(m["margin"] for m in metas.values()) / link, 3) if link > 0 else 0.0,
                       "survey_seconds": round(survey_s, 3)}
     return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view}, extra

@@ -188,7 +188,7 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
                   max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0, min_views: int = 3,
                   dedup: bool = True, max_normal_error: float | None = None,
                   progress: Callable[[int], None] | None = None, refs: Sequence[int] | None = None,
-                  region: Region | None = None) -> FusionResult:
+                  region: Region | None = None, pixels: bool = False) -> FusionResult:
     """Fuse the views ``0 .. len(shapes) - 1`` (view ``i``: an HxW depth map of ``shapes[i]``,
     its maps read by ``load(i)``) with at most ``resident`` views in memory at a time (at least
     a reference and its sources are).
@@ -217,7 +217,8 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
 
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per
     reference view, in order (``per_view``): ``candidates`` (confident pixels), ``already_fused``
-    (skipped by dedup), ``fused`` (points emitted with this view as reference).
+    (skipped by dedup), ``fused`` (points emitted with this view as reference).  ``ref_pixels``
+    (each point's flat reference pixel) is filled with ``pixels`` or a ``region``.
     """
     n = len(shapes)
     if min_views < 1:
@@ -261,7 +262,8 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
             loads += len(missing)
             for k in range(r, end):
                 per_view.append(_fuse_reference(V, pool, refs[k], need[k][1:], min_views, dedup, max_reproj_error,
-                                                max_rel_depth_diff, min_cos_normal, out, region))
+                                                max_rel_depth_diff, min_cos_normal, out, region,
+                                                pixels or region is not None))
                 if progress is not None:
                     progress(refs[k])
             r = end
@@ -271,23 +273,25 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
-        "per_view": [{k: v for k, v in p.items() if k != "undecided"} for p in per_view],
+        "per_view": [{k: v for k, v in p.items() if not k.startswith("undecided")} for p in per_view],
     }
     if region is not None:
         stats["undecided"] = int(sum(p.get("undecided", 0) for p in per_view))
+        stats["undecided_points"] = int(sum(p.get("undecided_points", 0) for p in per_view))
     if not out["points"]:
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views.astype(np.int32), stats, loads=loads)
     return FusionResult(np.concatenate(out["points"]), np.concatenate(out["colors"]), np.concatenate(out["normals"]),
                         num_views.astype(np.int32), stats, np.concatenate(out["ref"]), loads,
-                        np.concatenate(out["pix"]))
+                        np.concatenate(out["pix"]) if out["pix"] else np.zeros(0, np.int64))
 
 
 def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, dedup: bool, max_reproj_error: float,
                     max_rel_depth_diff: float, min_cos_normal: float | None, out: dict,
-                    region: Region | None = None) -> dict:
-    """The points of reference view ``r`` (its sources ``src`` in memory), appended to ``out``;
-    returns the view's statistics.  ``region``: see :class:`Region`."""
+                    region: Region | None = None, pixels: bool = False) -> dict:
+    """The points of reference view ``r`` (its sources ``src`` in memory), appended to ``out``
+    (with ``pixels`` their reference pixels too); returns the view's statistics.  ``region``: see
+    :class:`Region`."""
     H, W = V.shape[r]
     a = V.start(r)
     valid_r = V.valid[a:a + H * W]
@@ -348,6 +352,7 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
                 V.used[pix[certain[pt]]] = True
                 if V.maybe is not None:
                     V.maybe[pix[~certain[pt]]] = True
+            stat["undecided_points"] = int(np.count_nonzero(~certain & own_r[keep]))
             chosen = certain & own_r[keep]  # the points this part keeps
             sel = chosen[pt]
             pix, pt = pix[sel], (np.cumsum(chosen) - 1)[pt[sel]]
@@ -372,7 +377,8 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         out["normals"].append(normals)
         out["count"].append(count)
         out["ref"].append(np.full(nk, r, np.int32))
-        out["pix"].append(pix[:nk] - a)  # the kept reference pixels come first
+        if pixels:
+            out["pix"].append(pix[:nk] - a)  # the kept reference pixels come first
     return {**stat, "already_fused": already, "fused": nk}
 
 

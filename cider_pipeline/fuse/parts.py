@@ -101,7 +101,9 @@ def job_key(settings: dict, inputs: dict, grid: tuple) -> str:
 
 def run_tile(job: TileJob, index: int) -> dict:
     """Fuse tile ``index`` of ``job`` and write its part (kept where it is done already); returns
-    its meta: ``index``, ``points``, ``margin``, ``tries``, ``loads``, ``seconds``, ``per_view``."""
+    its meta: ``index``, ``points``, ``margin``, ``tries``, ``undecided`` (after each try),
+    ``loads`` (views read), ``references`` (views with pixels of the tile), ``seconds``,
+    ``per_view``, ``view_counts``, ``fingerprint`` (of the points file)."""
     part = job.part(index)
     done = part.meta(verify=True)
     if done is not None:
@@ -113,6 +115,7 @@ def run_tile(job: TileJob, index: int) -> dict:
     rec["p"], rec["c"], rec["n"], rec["k"], rec["r"], rec["q"] = (r.points, r.colors, r.normals, r.num_views,
                                                                   r.ref_views, r.ref_pixels)
     meta = {"index": index, "points": len(rec), "margin": r.margin, "tries": r.tries, "loads": r.loads,
+            "undecided": r.undecided, "references": len(r.per_view),
             "seconds": round(time.perf_counter() - t0, 3),
             "per_view": {str(v): s for v, s in r.per_view.items()},
             "view_counts": r.view_counts(len(job.shapes)).tolist()}

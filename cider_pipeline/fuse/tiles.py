@@ -115,6 +115,7 @@ class TileResult:
     margin: float = 0.0
     tries: int = 1
     loads: int = 0
+    undecided: list = field(default_factory=list)  # the tile's undecided pixels after each try (the last 0)
 
     def view_counts(self, n_views: int) -> np.ndarray:
         """(n_views,) points per reference view."""
@@ -209,7 +210,7 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
     distances); doubled until no pixel of the tile is undecided."""
     margin = FIRST_MARGIN_LINKS * p.link if margin is None else float(margin)
     margin = max(margin, 1e-12)
-    tries, loads = 0, 0
+    tries, loads, undecided = 0, 0, []
     while True:
         tries += 1
         box = run_box(p, tile, margin)
@@ -217,6 +218,7 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
         region = Region(run=box, own=(tile.lo, tile.hi), link=p.link)
         r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
         loads += r.loads
+        undecided.append(r.stats["undecided"])
         if r.stats["undecided"] == 0:
             break
         if all(math.isinf(x) for x in box[0] + box[1]):  # cannot happen: nothing lies outside all of space
@@ -224,7 +226,7 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
         margin *= 2
     per_view = {v: st for v, st in zip(refs, r.stats["per_view"]) if st["candidates"]}
     return TileResult(tile.index, r.points, r.colors, r.normals, r.num_views, r.ref_views, r.ref_pixels,
-                      per_view, margin, tries, loads)
+                      per_view, margin, tries, loads, undecided)
 
 
 def merge(parts: Sequence, n_views: int, chunk_points: int = 1 << 20) -> Iterable[tuple]:

@@ -9,7 +9,7 @@ from cider_pipeline.fuse.consistency import Region, ViewMaps, fuse_streamed, lin
 from cider_pipeline.geometry import Camera
 from cider_pipeline.io.ply import write_ply
 
-from fuse_scenes import city_scene
+from fuse_scenes import city_scene, uneven_sphere_scene
 
 FIELDS = ("points", "colors", "normals", "num_views", "ref_views", "ref_pixels")
 
@@ -34,7 +34,7 @@ def assert_same(a, b):
 @pytest.mark.parametrize("grid", [(2, 2, 1), (3, 3, 1), (2, 2, 2)])
 def test_tiles_give_the_one_piece_ply_bytes(city, grid, tmp_path):
     shapes, load, sources = city
-    one = fuse_streamed(shapes, load, sources, len(shapes))
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid)
     assert len(one.points) > 5000
     assert_same(one, tiled)
@@ -52,7 +52,7 @@ def test_a_partition_without_the_margin_logic_differs(city):
     the borders come out twice (the pixels a neighbour's point used are fused again) and some
     are lost (a pixel used here by a point that the one-piece run does not emit)."""
     shapes, load, sources = city
-    one = fuse_streamed(shapes, load, sources, len(shapes))
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
     p = tiles.plan(s, (3, 3, 1))
     naive = []
@@ -70,7 +70,7 @@ def test_a_margin_too_small_is_detected_and_grown(city):
     """From a margin of almost nothing the tiles find their pixels undecided and grow it until
     they are exact; with one link distance some still are undecided."""
     shapes, load, sources = city
-    one = fuse_streamed(shapes, load, sources, len(shapes))
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
     p = tiles.plan(s, (3, 3, 1))
     t = p.tiles[4]  # the centre tile: borders on four sides
@@ -89,7 +89,7 @@ def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch
     """Views dropped and read again keep their doubt as they keep their used pixels; the numpy
     code gives the same points."""
     shapes, load, sources = city
-    one = fuse_streamed(shapes, load, sources, len(shapes))
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1)))
     monkeypatch.setattr(kernel, "KERNEL", None)
     assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1)))
@@ -97,7 +97,7 @@ def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch
 
 def test_without_dedup_the_first_margin_suffices(city):
     shapes, load, sources = city
-    one = fuse_streamed(shapes, load, sources, len(shapes), dedup=False)
+    one = fuse_streamed(shapes, load, sources, len(shapes), dedup=False, pixels=True)
     tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 3, 1), dedup=False)
     assert_same(one, tiled)
     assert all(t["tries"] == 1 for t in tiled.stats["tiles"])
@@ -135,3 +135,41 @@ def test_grid_for_cuts_the_longest_cells():
     assert tiles.grid_for(1, (1.0, 1.0, 1.0)) == (1, 1, 1)
     with pytest.raises(ValueError):
         tiles.grid_for(0, (1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("rules", [{"max_normal_error": 10.0}, {"min_views": 2, "max_rel_depth_diff": 0.02},
+                                   {"min_views": 5, "max_reproj_error": 0.8}])
+def test_tiles_under_other_rules(city, rules):
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True, **rules)
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 2, 1), **rules))
+
+
+def test_tiles_of_the_uneven_sphere():
+    """Masks, a noisy view, unconfident regions, a view without colours and one without sources."""
+    cams, depths, confs, colors, masks, sources = uneven_sphere_scene()
+    shapes = [d.shape for d in depths]
+
+    def load(i):
+        return ViewMaps(depths[i], confs[i], cams[i], colors[i], masks[i])
+
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
+    for grid in ((2, 2, 1), (2, 2, 2), 5):
+        tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid)
+        assert_same(one, tiled)
+        assert tiled.stats["per_view"] == one.stats["per_view"]
+
+
+def test_reference_pixels_are_the_points_pixels():
+    """With min_views 1 and no sources each point is its reference pixel's back-projection:
+    ref_pixels names that pixel (a tilted plane, depth varying across the image)."""
+    cam = Camera(np.array([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]]), np.eye(3), np.zeros(3), 40, 30)
+    rows, cols = np.mgrid[0:30, 0:40]
+    depth = (4.0 + 0.05 * cols + 0.02 * rows).astype(np.float32)
+    depth[3, 5] = 0  # a hole: the flat pixels after it are not the point positions
+    r = fuse_streamed([depth.shape], lambda i: ViewMaps(depth, None, cam), [[]], 1, min_views=1, pixels=True)
+    assert len(r.points) == 40 * 30 - 1
+    v, u = np.divmod(r.ref_pixels, 40)
+    d = depth[v, u].astype(np.float64)
+    expected = np.stack([(u + 0.5 - 20) / 50 * d, (v + 0.5 - 15) / 50 * d, d], axis=1)
+    assert np.allclose(r.points, expected, rtol=1e-6)

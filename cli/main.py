@@ -309,7 +309,7 @@ def _report_fuse(s):
     if t and not s.get("skipped"):
         where = f" on the cluster ({s['cluster']['workers']} workers)" if s.get("cluster") else ""
         click.echo(f"  in {t['count']} tiles ({'x'.join(str(g) for g in t['grid'])}){where}, "
-                   f"{t['resumed']} kept from an interrupted run; the widest margin {t['margin_links']} link distances")
+                   f"{t['resumed']} kept from an interrupted run; {t['undecided']} pixels settled across tiles")
 
 
 @cli.command()

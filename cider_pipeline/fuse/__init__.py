@@ -119,8 +119,10 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
     tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
-    ``max_tries``, ``margin_links``: the largest margin in link distances, ``views_read``: by
-    all the tiles, a view read again counted again) and with a cluster
+    ``undecided``: the tiles' pixels they could not decide alone, ``settled_points``: the points
+    among them, :func:`~cider_pipeline.fuse.tiles.resolve`; ``margin_links``: the tiles' margin in
+    link distances, ``views_read``: by all the tiles, a view read again counted again) and with
+    a cluster
     ``cluster`` (``workers``, ``wall_seconds``).
     """
     grid_spec = parse_tiles(tiles) if tiles is not None else None
@@ -329,7 +331,9 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
         if t.index not in metas:
             metas[t.index] = job.part(t.index).meta()
     parts = [job.part(t.index) for t in job.plan.tiles]
-    total = sum(m["points"] for m in metas.values())
+    settled, settled_stats = tiling.resolve([q.doubt() for q in parts], n)
+    parts.append(settled)
+    total = sum(m["points"] for m in metas.values()) + len(settled.points)
     hist: dict[int, int] = {}
 
     def chunks():
@@ -345,12 +349,16 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
         for v, st in m["per_view"].items():
             for k in per_view[int(v)]:
                 per_view[int(v)][k] += int(st[k])
+    for v, st in settled_stats.items():
+        for k, x in st.items():
+            per_view[v][k] += x
     link = job.plan.link
     extra["tiles"] = {"grid": list(job.plan.grid), "count": len(job.plan.tiles),
                       "resumed": len(job.plan.tiles) - len(todo),
-                      "max_tries": max(m["tries"] for m in metas.values()),
+                      "undecided": sum(m["undecided"] for m in metas.values()),
+                      "settled_points": len(settled.points),
                       "views_read": sum(m["loads"] for m in metas.values()),
-                      "margin_links": round(max(m["margin"] for m in metas.values()) / link, 3) if link > 0 else 0.0,
+                      "margin_links": tiling.MARGIN_LINKS,
                       "survey_seconds": round(survey_s, 3)}
     return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view}, extra
 

@@ -80,6 +80,7 @@ class FusionResult:
     ref_views: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))  # (P,) reference view (list position)
     loads: int = 0  # views read (a view read again after it was dropped counts again)
     ref_pixels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (P,) flat reference pixel
+    doubt: dict | None = None  # with a Region and dedup: what settles its undecided pixels (Region)
 
 
 @dataclass(frozen=True)
@@ -97,8 +98,12 @@ class Region:
     Every decision not marked undecided is the one a run over all of space makes, so the kept
     points (``own``'s points whose decision is certain) are exactly its points there.
     ``stats["undecided"]`` counts the pixels of ``own`` whose state (fused, or already fused)
-    could not be decided; where it is 0, the part is exact (else run it again with a larger
-    ``run``)."""
+    could not be decided; ``FusionResult.doubt`` holds what settles them together with the
+    other parts' (:func:`cider_pipeline.fuse.tiles.resolve`): the undecided pixels (``ids``:
+    with enough consistent sources, their points in ``points``, ``colors``, ``normals``,
+    ``count``; ``low``: without), and used-by links ``src`` -> ``dst`` (pixels as ``view << 32 |
+    flat pixel``; ``certain``: from a point emitted for certain): all of the undecided points',
+    and the certain points' to pixels outside ``own``."""
 
     run: tuple
     own: tuple
@@ -236,7 +241,8 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
             uses[i].append(k)
     m = len(refs)
 
-    out = {"points": [], "colors": [], "normals": [], "count": [], "ref": [], "pix": []}
+    out = {"points": [], "colors": [], "normals": [], "count": [], "ref": [], "pix": [],
+           "doubt": {k: [] for k in ("points", "colors", "normals", "count", "ids", "low", "src", "dst", "certain")}}
     per_view, loads = [], 0
     with ThreadPoolExecutor(max_workers=THREADS) as pool:
         r = 0
@@ -278,12 +284,19 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     if region is not None:
         stats["undecided"] = int(sum(p.get("undecided", 0) for p in per_view))
         stats["undecided_points"] = int(sum(p.get("undecided_points", 0) for p in per_view))
+    doubt = None
+    if region is not None and dedup:
+        empty = {"points": ((0, 3), np.float32), "colors": ((0, 3), np.uint8), "normals": ((0, 3), np.float32),
+                 "count": (0, np.int32), "ids": (0, np.int64), "low": (0, np.int64), "src": (0, np.int64),
+                 "dst": (0, np.int64), "certain": (0, bool)}
+        doubt = {k: np.concatenate(v) if v else np.zeros(*empty[k]) for k, v in out["doubt"].items()}
     if not out["points"]:
         z = np.zeros((0, 3), np.float32)
-        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views.astype(np.int32), stats, loads=loads)
+        return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), num_views.astype(np.int32), stats, loads=loads,
+                            doubt=doubt)
     return FusionResult(np.concatenate(out["points"]), np.concatenate(out["colors"]), np.concatenate(out["normals"]),
                         num_views.astype(np.int32), stats, np.concatenate(out["ref"]), loads,
-                        np.concatenate(out["pix"]) if out["pix"] else np.zeros(0, np.int64))
+                        np.concatenate(out["pix"]) if out["pix"] else np.zeros(0, np.int64), doubt)
 
 
 def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, dedup: bool, max_reproj_error: float,
@@ -352,26 +365,29 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
                 V.used[pix[certain[pt]]] = True
                 if V.maybe is not None:
                     V.maybe[pix[~certain[pt]]] = True
-            stat["undecided_points"] = int(np.count_nonzero(~certain & own_r[keep]))
-            chosen = certain & own_r[keep]  # the points this part keeps
-            sel = chosen[pt]
-            pix, pt = pix[sel], (np.cumsum(chosen) - 1)[pt[sel]]
-            count = count[chosen]
+            own_k = own_r[keep]
+            stat["undecided_points"] = int(np.count_nonzero(~certain & own_k))
+            if V.maybe is not None:
+                _record_doubt(V, region, r, a, flat_r, keep, own_r & maybe_r, own_k, certain, pix[nk:], pt[nk:], out)
+            # the points of own pixels: those certain kept, the undecided ones put aside (doubt)
+            sel = own_k[pt]
+            pix, pt = pix[sel], (np.cumsum(own_k) - 1)[pt[sel]]
+            count = count[own_k]
             nk = len(count)
+            doubt = ~certain[own_k]
+            if nk and doubt.any():
+                points, normals, col = _point_values(V, pix, pt, count, nk, [r] + src)
+                d = out["doubt"]
+                for key, val in (("points", points), ("colors", col), ("normals", normals), ("count", count)):
+                    d[key].append(val[doubt])
+                    # the certain ones
+                    out[key if key != "count" else "count"].append(val[~doubt])
+                d["ids"].append((np.int64(r) << 32) + flat_r[keep][own_k][doubt])
+                out["ref"].append(np.full(int(np.count_nonzero(~doubt)), r, np.int32))
+                out["pix"].append(flat_r[keep][own_k][~doubt])
+                return {**stat, "already_fused": already, "fused": int(np.count_nonzero(~doubt))}
     if nk:
-        V.normals_at(pix, views=[r] + src)
-        if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
-            points, normals, col = V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, V.color, nk), count)
-        else:
-            def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
-                return np.stack([np.bincount(pt, weights=table[j, pix], minlength=nk) for j in range(3)], axis=1)
-
-            k = count.astype(np.float64)[:, None]
-            sum_nrm = sums(V.normal)
-            points = (sums(V.X) / k).astype(np.float32)
-            norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
-            normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-            col = np.clip(np.round(sums(V.color) / k), 0, 255).astype(np.uint8)
+        points, normals, col = _point_values(V, pix, pt, count, nk, [r] + src)
         out["points"].append(points)
         out["colors"].append(col)
         out["normals"].append(normals)
@@ -380,6 +396,46 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         if pixels:
             out["pix"].append(pix[:nk] - a)  # the kept reference pixels come first
     return {**stat, "already_fused": already, "fused": nk}
+
+
+def _point_values(V: _Views, pix: np.ndarray, pt: np.ndarray, count: np.ndarray, nk: int, views: list[int]):
+    """Points (float32), normals (float32) and colours (uint8) of ``nk`` points from their
+    contributions (pixel ``pix[i]`` to point ``pt[i]``, in order) and ``count`` s."""
+    V.normals_at(pix, views=views)
+    if V.kernel is not None:  # the same sums in the same order, and the same arithmetic, in C
+        return V.kernel.finish(V.kernel.point_sums(pt, pix, V.XN, V.color, nk), count)
+
+    def sums(table):  # (P, 3): per point, in the order of the contributions (bincount adds in order)
+        return np.stack([np.bincount(pt, weights=table[j, pix], minlength=nk) for j in range(3)], axis=1)
+
+    k = count.astype(np.float64)[:, None]
+    sum_nrm = sums(V.normal)
+    points = (sums(V.X) / k).astype(np.float32)
+    norm = np.linalg.norm(sum_nrm, axis=1, keepdims=True)
+    normals = (sum_nrm / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    col = np.clip(np.round(sums(V.color) / k), 0, 255).astype(np.uint8)
+    return points, normals, col
+
+
+def _record_doubt(V: _Views, region: Region, r: int, a: int, flat_r, keep, undecided_r, own_k, certain, src_pix,
+                  src_pt, out: dict) -> None:
+    """What a run over all of space needs to settle a region's undecided pixels (:class:`Region`,
+    ``FusionResult.doubt``): the own undecided pixels whose count is too low (they are only
+    fused already or not), and the used-by links of the own points: all of an undecided point's,
+    and those of a certain point to pixels this region does not own.  Pixels are named by
+    ``view << 32 | flat pixel``."""
+    d = out["doubt"]
+    ids_r = (np.int64(r) << 32) + flat_r
+    d["low"].append(ids_r[undecided_r & ~keep])
+    kept_ids = ids_r[keep]
+    slot = src_pix // V.slot_size
+    view = V.slot_view[slot]
+    dst = (view.astype(np.int64) << 32) + (src_pix - V.offset[view])
+    own_p, cert_p = own_k[src_pt], certain[src_pt]
+    link = own_p & (~cert_p | ~region.inside(V.X[:, src_pix], region.own))
+    d["src"].append(kept_ids[src_pt[link]])
+    d["dst"].append(dst[link])
+    d["certain"].append(cert_p[link])
 
 
 # --- the rule: a block of reference pixels against the sources ------------------------------
@@ -456,6 +512,7 @@ class _Views:
         self.used = np.zeros(total, bool)
         self.offset = np.full(len(shapes), -1, np.int64)  # view -> its slot's first pixel (-1: not in memory)
         self.free = list(range(capacity - 1, -1, -1))
+        self.slot_view = np.full(capacity + 1, -1, np.int64)  # slot -> the view in it (the sentinel's: -1)
         self.depth: dict[int, np.ndarray] = {}
         self.camera: dict[int, Camera] = {}
         self.proj: dict[int, np.ndarray] = {}
@@ -498,7 +555,9 @@ class _Views:
         """View ``i`` into a free slot: ``m`` = (depth, valid, camera, colours) (:func:`_prepared`).
         Independent per view: may run in threads (numpy and the kernel release the GIL)."""
         depth, valid, cam, color = m
-        a = self.free.pop() * self.slot_size
+        slot = self.free.pop()
+        a = slot * self.slot_size
+        self.slot_view[slot] = i
         size = depth.size
         self.offset[i] = a
         self.depth[i], self.camera[i], self.proj[i] = depth, cam, _projection(cam)

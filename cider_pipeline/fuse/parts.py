@@ -1,8 +1,9 @@
 """The tiles of ``cider fuse --tiles`` as files: what one tile task needs (:class:`TileJob`, the
 same for every tile, small enough to send to a cluster), the task itself (:func:`run_tile`), and
-its result on disk (:class:`PartFile`): ``records/fuse-tiles/KEY-NNNN.npy`` (the points, one
-structured array) and ``KEY-NNNN.json`` beside it (written after it: the tile is done when it
-exists), both written atomically, so that an interrupted run resumes with the tiles not done.
+its result on disk (:class:`PartFile`): ``records/fuse-tiles/KEY-NNNN.npy`` (the certain points,
+one structured array), ``KEY-NNNN.doubt.npz`` (what settles the undecided pixels,
+:func:`~cider_pipeline.fuse.tiles.resolve`) and ``KEY-NNNN.json`` (written after them: the tile
+is done when it exists, with the other two's hashes), all written atomically, so that an interrupted run resumes with the tiles not done.
 ``KEY`` is a hash of the settings, the inputs' fingerprints and the tiles, so that parts of a
 different run are never taken.
 
@@ -101,9 +102,9 @@ def job_key(settings: dict, inputs: dict, grid: tuple) -> str:
 
 def run_tile(job: TileJob, index: int) -> dict:
     """Fuse tile ``index`` of ``job`` and write its part (kept where it is done already); returns
-    its meta: ``index``, ``points``, ``margin``, ``tries``, ``undecided`` (after each try),
-    ``loads`` (views read), ``references`` (views with pixels of the tile), ``seconds``,
-    ``per_view``, ``view_counts``, ``fingerprint`` (of the points file)."""
+    its meta: ``index``, ``points`` (certain), ``margin``, ``undecided`` (pixels), ``loads`` (views
+    read), ``references`` (views with pixels of the tile), ``seconds``, ``per_view``,
+    ``view_counts``, ``fingerprint`` (of the points file) and ``doubt_fingerprint``."""
     part = job.part(index)
     done = part.meta(verify=True)
     if done is not None:
@@ -114,27 +115,28 @@ def run_tile(job: TileJob, index: int) -> dict:
     rec = np.empty(len(r.points), POINT)
     rec["p"], rec["c"], rec["n"], rec["k"], rec["r"], rec["q"] = (r.points, r.colors, r.normals, r.num_views,
                                                                   r.ref_views, r.ref_pixels)
-    meta = {"index": index, "points": len(rec), "margin": r.margin, "tries": r.tries, "loads": r.loads,
+    meta = {"index": index, "points": len(rec), "margin": r.margin, "loads": r.loads,
             "undecided": r.undecided, "references": len(r.per_view),
             "seconds": round(time.perf_counter() - t0, 3),
             "per_view": {str(v): s for v, s in r.per_view.items()},
             "view_counts": r.view_counts(len(job.shapes)).tolist()}
-    part.write(rec, meta)
+    part.write(rec, r.doubt, meta)
     return part.meta()
 
 
 class PartFile:
-    """One tile's part: ``PATH.npy`` (its points, :data:`POINT`) and ``PATH.json`` (its meta)."""
+    """One tile's part: ``PATH.npy`` (its certain points, :data:`POINT`), ``PATH.doubt.npz`` and
+    ``PATH.json`` (its meta)."""
 
     def __init__(self, path: Path):
         self.npy, self.json = path.with_name(path.name + ".npy"), path.with_name(path.name + ".json")
-        self._counts = None
+        self.doubt_npz = path.with_name(path.name + ".doubt.npz")
 
     def meta(self, verify: bool = False) -> dict | None:
         """The meta of a finished part, or None (not done, or damaged: to be done again).
         ``verify``: check the points file's content against the fingerprint in the meta
         (else only its header and size)."""
-        if not (self.json.exists() and self.npy.exists()):
+        if not (self.json.exists() and self.npy.exists() and self.doubt_npz.exists()):
             return None
         try:
             meta = read_json(self.json)
@@ -143,21 +145,30 @@ class PartFile:
                 size = f.tell() + meta["points"] * POINT.itemsize
             if shape != (meta["points"],) or dtype != POINT or self.npy.stat().st_size != size:
                 return None
-            if verify and content_fingerprint(self.npy) != meta["fingerprint"]:
+            if verify and (content_fingerprint(self.npy) != meta["fingerprint"]
+                           or content_fingerprint(self.doubt_npz) != meta["doubt_fingerprint"]):
                 return None
         except (OSError, ValueError, KeyError):
             return None
         return meta
 
-    def write(self, rec: np.ndarray, meta: dict) -> None:
+    def write(self, rec: np.ndarray, doubt: dict, meta: dict) -> None:
         with atomic_path(self.npy, suffix=".npy") as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, rec)
-        write_json(self.json, {**meta, "fingerprint": content_fingerprint(self.npy)})
+        with atomic_path(self.doubt_npz, suffix=".npz") as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **doubt)
+        write_json(self.json, {**meta, "fingerprint": content_fingerprint(self.npy),
+                               "doubt_fingerprint": content_fingerprint(self.doubt_npz)})
 
-    def remove(self) -> None:
-        self.json.unlink(missing_ok=True)
-        self.npy.unlink(missing_ok=True)
+    def doubt(self) -> dict:
+        """What settles the tile's undecided pixels (:func:`~cider_pipeline.fuse.tiles.resolve`)."""
+        try:
+            with np.load(self.doubt_npz) as z:
+                return {k: z[k] for k in tiles.empty_doubt()}
+        except (OSError, ValueError, KeyError) as e:
+            raise CiderError(f"{self.doubt_npz}: unreadable ({e}); run again to fuse its tile again") from None
 
     # what tiles.merge reads: the points by reference view, read from the file a slice at a time
     def view_counts(self, n_views: int) -> np.ndarray:

@@ -27,14 +27,18 @@ The scheme:
    is exact), tracking which decisions could depend on points outside
    (:class:`~cider_pipeline.fuse.consistency.Region`: pixels within ``L`` of the grown box's
    border may have been used from outside, and the doubt travels along the used-by links).
-   Only the tile's own points whose decision is certain are kept; where any of the tile's own
-   pixels is undecided, the margin is doubled and the tile run again (a side of the grown box
-   past the scene's box has nothing beyond it and counts as no border, so this ends);
-4. :func:`merge`: the tiles' points in the one-piece order (reference view, then pixel).
+   The tile's own points whose decision is certain are the one-piece run's; for its own
+   undecided pixels it keeps their counts, points and used-by links, and for its certain points
+   their links to pixels of other tiles;
+4. :func:`resolve`: the undecided pixels of all tiles settled in the order of the views from
+   those links, as the one-piece run decides them (pure bookkeeping: no depth map is read);
+5. :func:`merge`: the tiles' points and the settled ones in the one-piece order (reference
+   view, then pixel).
 
 The tiles are independent: run one after another (bounded memory: a tile's views and points)
-or as cluster tasks (:mod:`cider_pipeline.fuse.cluster`).  Without dedup no decision depends on
-another and the first margin always suffices.
+or as cluster tasks (:mod:`cider_pipeline.fuse.cluster`).  The margin changes only how much is
+left to :func:`resolve` (none where chains of dependence are shorter than it), never the
+points.  Without dedup no decision depends on another and nothing is undecided.
 """
 from __future__ import annotations
 
@@ -48,8 +52,8 @@ import numpy as np
 from .consistency import (THREADS, FusionResult, Region, ViewMaps, _backproject, _valid_map, fuse_streamed,
                           link_distance)
 
-#: the first margin of a tile, in link distances; doubled while the tile has undecided pixels
-FIRST_MARGIN_LINKS = 4.0
+#: the margin around a tile, in link distances
+MARGIN_LINKS = 4.0
 #: relative padding of the views' boxes (they are found with numpy, the tile runs may use the
 #: compiled kernel: the same bytes, padded all the same)
 _PAD = 1e-9
@@ -100,9 +104,11 @@ class Plan:
 
 @dataclass
 class TileResult:
-    """One tile's points (its own, in the one-piece order), ``ref_views`` / ``ref_pixels`` their
-    reference view and flat pixel, ``per_view`` ``{view: {candidates, already_fused, fused}}``
-    of its own pixels, the ``margin`` that sufficed and the ``tries`` (1 + the times it grew)."""
+    """One tile's certain points (its own, in the one-piece order), ``ref_views`` / ``ref_pixels``
+    their reference view and flat pixel, ``per_view`` ``{view: {candidates, already_fused,
+    fused}}`` of its own pixels (the undecided counted by :func:`resolve`), its ``margin``, the
+    views it read (``loads``), its ``undecided`` pixels and the ``doubt`` that settles them
+    (:attr:`~cider_pipeline.fuse.consistency.FusionResult.doubt`)."""
 
     index: int
     points: np.ndarray
@@ -113,9 +119,9 @@ class TileResult:
     ref_pixels: np.ndarray
     per_view: dict = field(default_factory=dict)
     margin: float = 0.0
-    tries: int = 1
     loads: int = 0
-    undecided: list = field(default_factory=list)  # the tile's undecided pixels after each try (the last 0)
+    undecided: int = 0  # own pixels left undecided (settled by resolve)
+    doubt: dict = field(default_factory=lambda: empty_doubt())
 
     def view_counts(self, n_views: int) -> np.ndarray:
         """(n_views,) points per reference view."""
@@ -203,30 +209,85 @@ def references(s: Survey, box: tuple[tuple, tuple]) -> list[int]:
 def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
               sources: Sequence[Sequence[int]], resident: int, *, dedup: bool = True, margin: float | None = None,
               **rules) -> TileResult:
-    """The points ``tile`` owns, exactly as :func:`~cider_pipeline.fuse.consistency.fuse_streamed`
-    over all the views makes them (the same ``shapes``, ``load``, ``sources``, ``resident``,
-    ``dedup`` and ``rules``: min_confidence, max_rel_depth_diff, max_reproj_error, min_views,
-    max_normal_error).  ``margin``: the first margin (default :data:`FIRST_MARGIN_LINKS` link
-    distances); doubled until no pixel of the tile is undecided."""
-    margin = FIRST_MARGIN_LINKS * p.link if margin is None else float(margin)
-    margin = max(margin, 1e-12)
-    tries, loads, undecided = 0, 0, []
-    while True:
-        tries += 1
-        box = run_box(p, tile, margin)
-        refs = references(s, box)
-        region = Region(run=box, own=(tile.lo, tile.hi), link=p.link)
-        r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
-        loads += r.loads
-        undecided.append(r.stats["undecided"])
-        if r.stats["undecided"] == 0:
-            break
-        if all(math.isinf(x) for x in box[0] + box[1]):  # cannot happen: nothing lies outside all of space
-            raise RuntimeError(f"fuse_tile: tile {tile.index} undecided over all of space")
-        margin *= 2
+    """The points ``tile`` owns that are certain, exactly as
+    :func:`~cider_pipeline.fuse.consistency.fuse_streamed` over all the views makes them (the
+    same ``shapes``, ``load``, ``sources``, ``resident``, ``dedup`` and ``rules``:
+    min_confidence, max_rel_depth_diff, max_reproj_error, min_views, max_normal_error), and in
+    ``doubt`` what :func:`resolve` needs to settle the undecided ones.  ``margin``: how far
+    around the tile reference pixels are fused (default :data:`MARGIN_LINKS` link
+    distances): a wider one leaves fewer pixels undecided and costs more."""
+    margin = MARGIN_LINKS * p.link if margin is None else float(margin)
+    box = run_box(p, tile, max(margin, 0.0))
+    refs = references(s, box)
+    region = Region(run=box, own=(tile.lo, tile.hi), link=p.link)
+    r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
     per_view = {v: st for v, st in zip(refs, r.stats["per_view"]) if st["candidates"]}
     return TileResult(tile.index, r.points, r.colors, r.normals, r.num_views, r.ref_views, r.ref_pixels,
-                      per_view, margin, tries, loads, undecided)
+                      per_view, margin, r.loads, r.stats["undecided"], r.doubt or empty_doubt())
+
+
+def empty_doubt() -> dict:
+    """A :attr:`TileResult.doubt` with nothing undecided."""
+    return {"points": np.zeros((0, 3), np.float32), "colors": np.zeros((0, 3), np.uint8),
+            "normals": np.zeros((0, 3), np.float32), "count": np.zeros(0, np.int32), "ids": np.zeros(0, np.int64),
+            "low": np.zeros(0, np.int64), "src": np.zeros(0, np.int64), "dst": np.zeros(0, np.int64),
+            "certain": np.zeros(0, bool)}
+
+
+def resolve(doubts: Sequence[dict], n_views: int) -> tuple[TileResult, dict]:
+    """Settle the tiles' undecided pixels as the run over all of space decides them.
+
+    A pixel is fused iff it has enough consistent sources and no point of an earlier view used
+    it.  Every tile's certain decisions are that run's; an undecided pixel ``q`` of one tile can
+    only have been used by a point whose owner lists the link (an undecided point lists all its
+    links, a certain one those to pixels of other tiles: a certain point of ``q``'s own tile
+    would have made ``q`` certain).  So, in the order of the views: ``q`` is used iff a link to
+    it comes from an earlier view's point that is fused (certain, or settled so before); it is
+    fused iff its count is enough (it is among ``ids``, not ``low``) and it is not used.
+
+    Returns the settled points (a :class:`TileResult`, index -1, in the one-piece order) and
+    ``{view: {"already_fused": k, "fused": m}}`` to add to the tiles' statistics."""
+    cat = {k: np.concatenate([d[k] for d in doubts]) if doubts else empty_doubt()[k] for k in empty_doubt()}
+    U = np.concatenate([cat["ids"], cat["low"]])
+    enough = np.concatenate([np.ones(len(cat["ids"]), bool), np.zeros(len(cat["low"]), bool)])
+    order = np.argsort(U, kind="stable")
+    U, enough = U[order], enough[order]
+    if len(U) > 1 and np.any(U[1:] == U[:-1]):
+        raise ValueError("resolve: a pixel is undecided in two tiles")
+    # the links to undecided pixels; their sources' place in U where undecided themselves
+    pos = np.searchsorted(U, cat["dst"])
+    hit = pos < len(U)
+    hit[hit] = U[pos[hit]] == cat["dst"][hit]
+    dst, src, certain = pos[hit], cat["src"][hit], cat["certain"][hit]
+    src_pos = np.searchsorted(U, src)
+    if not np.all(certain | ((src_pos < len(U)) & (U[np.minimum(src_pos, max(len(U) - 1, 0))] == src))):
+        raise ValueError("resolve: an undecided point's link without the point")
+    src_view, dst_view = src >> 32, U[dst] >> 32
+    by_dst = np.argsort(dst, kind="stable")
+    dst, src_pos, certain, src_view, dst_view = dst[by_dst], src_pos[by_dst], certain[by_dst], src_view[by_dst], \
+        dst_view[by_dst]
+    fused, used = np.zeros(len(U), bool), np.zeros(len(U), bool)
+    views = U >> 32
+    starts = np.searchsorted(views, np.arange(n_views + 1))
+    lstarts = np.searchsorted(dst_view, np.arange(n_views + 1))
+    for v in np.unique(views):
+        a, b = starts[v], starts[v + 1]
+        la, lb = lstarts[v], lstarts[v + 1]
+        if lb > la:
+            live = (src_view[la:lb] < v) & (certain[la:lb] | fused[np.minimum(src_pos[la:lb], len(U) - 1)])
+            used[dst[la:lb][live]] = True
+        fused[a:b] = enough[a:b] & ~used[a:b]
+    stats = {}
+    for v in np.unique(views):
+        a, b = starts[v], starts[v + 1]
+        stats[int(v)] = {"already_fused": int(np.count_nonzero(used[a:b])), "fused": int(np.count_nonzero(fused[a:b]))}
+    # the settled points, in the order of U (view, then pixel)
+    point_of = np.argsort(cat["ids"], kind="stable")  # ids sorted, as in U
+    chosen = point_of[fused[enough]]
+    ids = cat["ids"][chosen]
+    part = TileResult(-1, cat["points"][chosen], cat["colors"][chosen], cat["normals"][chosen],
+                      cat["count"][chosen], (ids >> 32).astype(np.int32), ids & 0xFFFFFFFF)
+    return part, stats
 
 
 def merge(parts: Sequence, n_views: int, chunk_points: int = 1 << 20) -> Iterable[tuple]:
@@ -273,10 +334,12 @@ def merged_stats(parts: Sequence[TileResult], n_views: int) -> dict:
 
 
 def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], sources: Sequence[Sequence[int]],
-               resident: int, grid: tuple[int, int, int] | int, *, dedup: bool = True, **rules) -> FusionResult:
+               resident: int, grid: tuple[int, int, int] | int, *, dedup: bool = True, margin: float | None = None,
+               **rules) -> FusionResult:
     """:func:`fuse_streamed` (same arguments) in the tiles of ``grid`` (cells along x, y, z, or a
-    count for :func:`grid_for`), one after another, in memory: the same points in the same
-    order.  ``stats`` also has ``tiles``: per tile its ``margin``, ``tries`` and points."""
+    count for :func:`grid_for`), one after another, in memory, their undecided pixels settled by
+    :func:`resolve`: the same points in the same order.  ``margin``: :func:`fuse_tile`'s.
+    ``stats`` also has ``tiles``: per tile its ``margin``, ``undecided`` pixels and certain points."""
     rules_survey = {k: rules[k] for k in ("max_rel_depth_diff", "max_reproj_error") if k in rules}
     s = survey(shapes, load, min_confidence=rules.get("min_confidence", 0.8),
                max_rel_depth_diff=rules_survey.get("max_rel_depth_diff", 0.01),
@@ -285,11 +348,17 @@ def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps
         lo, hi = s.box()
         grid = grid_for(grid, hi - lo)
     p = plan(s, grid)
-    parts = [fuse_tile(p, s, t, shapes, load, sources, resident, dedup=dedup, **rules) for t in p.tiles]
+    parts = [fuse_tile(p, s, t, shapes, load, sources, resident, dedup=dedup, margin=margin, **rules)
+             for t in p.tiles]
     n = len(shapes)
-    chunks = list(merge(parts, n))
-    stats = merged_stats(parts, n)
-    stats["tiles"] = [{"index": q.index, "margin": q.margin, "tries": q.tries, "points": len(q.points)} for q in parts]
+    settled, settled_stats = resolve([q.doubt for q in parts], n)
+    stats = merged_stats(parts + [settled], n)
+    for v, st in settled_stats.items():
+        for k, x in st.items():
+            stats["per_view"][v][k] += x
+    stats["tiles"] = [{"index": q.index, "margin": q.margin, "undecided": q.undecided, "points": len(q.points)}
+                      for q in parts]
+    chunks = list(merge(parts + [settled], n))
     if not chunks:
         z = np.zeros((0, 3), np.float32)
         return FusionResult(z, np.zeros((0, 3), np.uint8), z.copy(), np.zeros(0, np.int32), stats,

@@ -1,6 +1,7 @@
-"""Fusion in tiles (cider_pipeline.fuse.tiles): the tiles' points together are the one-piece
-run's, the same bytes in the same order, on a scene of planes and boxes whose tiles cut through
-surfaces; a partition without the margin logic is not."""
+"""Fusion in tiles (cider_pipeline.fuse.tiles): the tiles' points, with their undecided pixels
+settled across tiles, are the one-piece run's, the same bytes in the same order, on a scene of
+planes and boxes whose tiles cut through surfaces, at any margin; a partition without the doubt
+tracking is not, nor is one settled without the links."""
 import numpy as np
 import pytest
 
@@ -31,11 +32,12 @@ def assert_same(a, b):
         assert getattr(a, k).dtype == getattr(b, k).dtype, k
 
 
-@pytest.mark.parametrize("grid", [(2, 2, 1), (3, 3, 1), (2, 2, 2)])
-def test_tiles_give_the_one_piece_ply_bytes(city, grid, tmp_path):
+@pytest.mark.parametrize("grid, margin", [((2, 2, 1), None), ((3, 3, 1), None), ((2, 2, 2), None),
+                                          ((3, 3, 1), 0.0), ((2, 3, 2), 0.05)])
+def test_tiles_give_the_one_piece_ply_bytes(city, grid, margin, tmp_path):
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
-    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid)
+    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin)
     assert len(one.points) > 5000
     assert_same(one, tiled)
     assert tiled.stats["per_view"] == one.stats["per_view"]
@@ -66,23 +68,30 @@ def test_a_partition_without_the_margin_logic_differs(city):
     assert keys - one_keys and one_keys - keys
 
 
-def test_a_margin_too_small_is_detected_and_grown(city):
-    """From a margin of almost nothing the tiles find their pixels undecided and grow it until
-    they are exact; with one link distance some still are undecided."""
+def test_with_no_margin_the_undecided_pixels_are_settled_across_tiles(city):
+    """Tiles fused with no margin leave many pixels undecided (their points' fate depends on the
+    neighbours'); resolve settles them to the one-piece points.  Settling them without the links
+    (every undecided point fused) gives other points: the links carry the decisions."""
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
     p = tiles.plan(s, (3, 3, 1))
-    t = p.tiles[4]  # the centre tile: borders on four sides
-    box = tiles.run_box(p, t, p.link)
-    r = fuse_streamed(shapes, load, sources, len(shapes), refs=tiles.references(s, box),
-                      region=Region(run=box, own=(t.lo, t.hi), link=p.link))
-    assert r.stats["undecided"] > 0
-    parts = [tiles.fuse_tile(p, s, t, shapes, load, sources, len(shapes), margin=1e-6) for t in p.tiles]
-    assert max(q.tries for q in parts) > 5
-    merged = [np.concatenate([c[k] for c in tiles.merge(parts, len(shapes))]) for k in range(6)]
+    parts = [tiles.fuse_tile(p, s, t, shapes, load, sources, len(shapes), margin=0.0) for t in p.tiles]
+    assert sum(q.undecided for q in parts) > 5000
+    settled, _ = tiles.resolve([q.doubt for q in parts], len(shapes))
+    assert len(settled.points) > 1000
+    merged = [np.concatenate([c[k] for c in tiles.merge(parts + [settled], len(shapes))]) for k in range(6)]
     for k, a in zip(FIELDS, merged):
         assert np.array_equal(a, getattr(one, k)), k
+    unlinked = [{**q.doubt, "src": q.doubt["src"][:0], "dst": q.doubt["dst"][:0], "certain": q.doubt["certain"][:0]}
+                for q in parts]
+    wrong, _ = tiles.resolve(unlinked, len(shapes))
+    assert len(wrong.points) > len(settled.points)
+    # one link distance of margin: fewer undecided, the same points
+    box = tiles.run_box(p, p.tiles[4], p.link)
+    r = fuse_streamed(shapes, load, sources, len(shapes), refs=tiles.references(s, box),
+                      region=Region(run=box, own=(p.tiles[4].lo, p.tiles[4].hi), link=p.link))
+    assert 0 < r.stats["undecided"] < parts[4].undecided
 
 
 def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch):
@@ -90,9 +99,9 @@ def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch
     code gives the same points."""
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1)))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1), margin=0.0))
     monkeypatch.setattr(kernel, "KERNEL", None)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1)))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1), margin=0.0))
 
 
 def test_without_dedup_the_first_margin_suffices(city):
@@ -100,7 +109,7 @@ def test_without_dedup_the_first_margin_suffices(city):
     one = fuse_streamed(shapes, load, sources, len(shapes), dedup=False, pixels=True)
     tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 3, 1), dedup=False)
     assert_same(one, tiled)
-    assert all(t["tries"] == 1 for t in tiled.stats["tiles"])
+    assert all(t["undecided"] == 0 for t in tiled.stats["tiles"])
 
 
 def test_the_link_distance_bounds_the_farthest_consistent_pair():
@@ -142,7 +151,7 @@ def test_grid_for_cuts_the_longest_cells():
 def test_tiles_under_other_rules(city, rules):
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True, **rules)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 2, 1), **rules))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 2, 1), margin=0.0, **rules))
 
 
 def test_tiles_of_the_uneven_sphere():
@@ -154,8 +163,8 @@ def test_tiles_of_the_uneven_sphere():
         return ViewMaps(depths[i], confs[i], cams[i], colors[i], masks[i])
 
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
-    for grid in ((2, 2, 1), (2, 2, 2), 5):
-        tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid)
+    for grid, margin in (((2, 2, 1), None), ((2, 2, 2), 0.0), (5, 0.1)):
+        tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin)
         assert_same(one, tiled)
         assert tiled.stats["per_view"] == one.stats["per_view"]
 

@@ -9,6 +9,7 @@ import pytest
 from cider_pipeline import depth_cluster, fuse
 from cider_pipeline import workspace as ws
 from cider_pipeline.fuse import parts
+from cider_pipeline.fuse import tiles as tiling
 from cider_pipeline.utils import CiderError
 
 from conftest import one_line_error, run
@@ -25,11 +26,14 @@ def sphere_ws(tmp_path):
     return root, (root / ws.FUSED).read_bytes(), ws.read_record(root, "fuse")
 
 
-@pytest.mark.parametrize("tiles", [4, "3x3", "2x2x2"])
-def test_tiled_stage_writes_the_one_piece_ply_and_record(sphere_ws, tiles):
+@pytest.mark.parametrize("tiles, margin", [(4, None), ("3x3", None), ("2x2x2", None), ("3x3", 0.0)])
+def test_tiled_stage_writes_the_one_piece_ply_and_record(sphere_ws, tiles, margin, monkeypatch):
     root, one_bytes, one_record = sphere_ws
     out = root / "tiled.ply"
+    if margin is not None:  # no margin: pixels left undecided, settled from the parts' files
+        monkeypatch.setattr(tiling, "MARGIN_LINKS", margin)
     s = fuse.main(root, progress=False, tiles=tiles, output=out, overwrite=True)
+    assert (s["tiles"]["undecided"] > 100) == (margin == 0.0)
     assert out.read_bytes() == one_bytes
     record = ws.read_record(root, "fuse")
     assert record["per_view"] == one_record["per_view"]
@@ -42,6 +46,7 @@ def test_tiled_stage_writes_the_one_piece_ply_and_record(sphere_ws, tiles):
 
 def test_an_interrupted_tiled_run_resumes_with_the_tiles_not_done(sphere_ws, monkeypatch):
     root, one_bytes, _ = sphere_ws
+    monkeypatch.setattr(tiling, "MARGIN_LINKS", 0.0)  # the parts hold undecided pixels too
     real, calls = parts.run_tile, []
 
     def dies_at_the_third(job, index):

@@ -120,8 +120,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
     tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
     ``undecided``: the tiles' pixels they could not decide alone, ``settled_points``: the points
-    among them, :func:`~cider_pipeline.fuse.tiles.resolve`; ``margin_links``: the tiles' margin in
-    link distances, ``views_read``: by all the tiles, a view read again counted again) and with
+    among them, :func:`~cider_pipeline.fuse.tiles.resolve`; ``max_tries``, ``margin_links``: the
+    widest margin a tile took, in link distances, ``views_read``: by all the tiles, a view read again counted again) and with
     a cluster
     ``cluster`` (``workers``, ``wall_seconds``).
     """
@@ -358,7 +358,8 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
                       "undecided": sum(m["undecided"] for m in metas.values()),
                       "settled_points": len(settled.points),
                       "views_read": sum(m["loads"] for m in metas.values()),
-                      "margin_links": tiling.MARGIN_LINKS,
+                      "max_tries": max(m["tries"] for m in metas.values()),
+                      "margin_links": round(max(m["margin"] for m in metas.values()) / link, 3) if link > 0 else 0.0,
                       "survey_seconds": round(survey_s, 3)}
     return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view}, extra
 

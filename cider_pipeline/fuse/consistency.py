@@ -98,7 +98,8 @@ class Region:
     Every decision not marked undecided is the one a run over all of space makes, so the kept
     points (``own``'s points whose decision is certain) are exactly its points there.
     ``stats["undecided"]`` counts the pixels of ``own`` whose state (fused, or already fused)
-    could not be decided; ``FusionResult.doubt`` holds what settles them together with the
+    could not be decided (past ``max_undecided`` the run stops with :class:`TooUndecided`,
+    before their records take much memory); ``FusionResult.doubt`` holds what settles them together with the
     other parts' (:func:`cider_pipeline.fuse.tiles.resolve`): the undecided pixels (``ids``:
     with enough consistent sources, their points in ``points``, ``colors``, ``normals``,
     ``count``; ``low``: without), and used-by links ``src`` -> ``dst`` (pixels as ``view << 32 |
@@ -108,6 +109,8 @@ class Region:
     run: tuple
     own: tuple
     link: float
+    max_undecided: int | None = None  # more undecided pixels of ``own`` than this: TooUndecided, at once
+
 
     def inside(self, X: np.ndarray, box: tuple) -> np.ndarray:
         """(N,) whether each column of the (3, N) points ``X`` lies in ``box``."""
@@ -126,6 +129,10 @@ class Region:
             for j in range(3):
                 near |= (X[j] - lo[j] <= self.link) | (hi[j] - X[j] <= self.link)
         return near
+
+
+class TooUndecided(Exception):
+    """A :class:`Region`'s run left more pixels undecided than its ``max_undecided``."""
 
 
 def link_distance(camera: Camera, max_depth: float, max_rel_depth_diff: float, max_reproj_error: float) -> float:
@@ -321,6 +328,9 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
         maybe_r = V.maybe[a + flat_r] if V.maybe is not None else np.zeros(len(flat_r), bool)
         already = int(np.count_nonzero(own_v & used_v))
         stat = {"candidates": int(np.count_nonzero(own_v)), "undecided": int(np.count_nonzero(own_r & maybe_r))}
+        V.undecided += stat["undecided"]
+        if region.max_undecided is not None and V.undecided > region.max_undecided:
+            raise TooUndecided(f"more than {region.max_undecided} pixels undecided")
     g_r = a + flat_r
     N = len(flat_r)
     if src and N:
@@ -379,9 +389,8 @@ def _fuse_reference(V: _Views, pool, r: int, src: list[int], min_views: int, ded
                 points, normals, col = _point_values(V, pix, pt, count, nk, [r] + src)
                 d = out["doubt"]
                 for key, val in (("points", points), ("colors", col), ("normals", normals), ("count", count)):
-                    d[key].append(val[doubt])
-                    # the certain ones
-                    out[key if key != "count" else "count"].append(val[~doubt])
+                    d[key].append(val[doubt])  # the undecided ones aside, the certain ones out
+                    out[key].append(val[~doubt])
                 d["ids"].append((np.int64(r) << 32) + flat_r[keep][own_k][doubt])
                 out["ref"].append(np.full(int(np.count_nonzero(~doubt)), r, np.int32))
                 out["pix"].append(flat_r[keep][own_k][~doubt])
@@ -520,6 +529,7 @@ class _Views:
         # with a Region and dedup: the pixels perhaps used by a point not known here (Region)
         self.region = region
         self.maybe = None if region is None else np.zeros(total, bool)
+        self.undecided = 0  # the region's undecided pixels so far
         self._maybe_of_dropped: dict[int, np.ndarray] = {}
 
     def resident(self, i: int) -> bool:

@@ -49,11 +49,17 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from .consistency import (THREADS, FusionResult, Region, ViewMaps, _backproject, _valid_map, fuse_streamed,
-                          link_distance)
+from .consistency import (THREADS, FusionResult, Region, TooUndecided, ViewMaps, _backproject, _valid_map,
+                          fuse_streamed, link_distance)
 
-#: the margin around a tile, in link distances
+#: the margin around a tile, in link distances (first; doubled while too much is undecided)
 MARGIN_LINKS = 4.0
+#: a tile whose undecided pixels are more than this share of its views' pixels (or than
+#: MIN_UNDECIDED_CAP, the larger) is fused again with twice the margin: chains of dependence
+#: longer than the margin (many views over one region) are then decided in the tile, and what
+#: is left to resolve() stays small
+MAX_UNDECIDED_SHARE = 0.01
+MIN_UNDECIDED_CAP = 10_000
 #: relative padding of the views' boxes (they are found with numpy, the tile runs may use the
 #: compiled kernel: the same bytes, padded all the same)
 _PAD = 1e-9
@@ -63,12 +69,13 @@ _PAD = 1e-9
 class Survey:
     """The views' extents: ``lo``, ``hi`` (n, 3) the box of each view's back-projected valid
     pixels (NaN for a view without one), ``max_depth`` (n,), ``link`` (n,) the link distance of
-    each view as a reference."""
+    each view as a reference, ``valid`` (n,) its valid pixels."""
 
     lo: np.ndarray
     hi: np.ndarray
     max_depth: np.ndarray
     link: np.ndarray
+    valid: np.ndarray  # (n,) each view's valid pixels
 
     @property
     def has_pixels(self) -> np.ndarray:
@@ -122,6 +129,7 @@ class TileResult:
     loads: int = 0
     undecided: int = 0  # own pixels left undecided (settled by resolve)
     doubt: dict = field(default_factory=lambda: empty_doubt())
+    tries: int = 1  # runs (the margin doubled after each but the last)
 
     def view_counts(self, n_views: int) -> np.ndarray:
         """(n_views,) points per reference view."""
@@ -138,13 +146,14 @@ def survey(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], *
     """One pass over the views (``load(i)``; colours are not read): the extents of :class:`Survey`."""
     n = len(shapes)
     lo, hi = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
-    max_depth, link = np.zeros(n), np.zeros(n)
+    max_depth, link, count = np.zeros(n), np.zeros(n), np.zeros(n, np.int64)
 
     def one(i):
         m = load(i)
         depth = np.ascontiguousarray(m.depth, dtype=np.float32)
         valid = _valid_map(depth, None if m.conf is None else np.asarray(m.conf), min_confidence, m.mask)
         rows, cols = np.nonzero(valid)
+        count[i] = rows.size
         if not rows.size:
             return
         d = depth[rows, cols].astype(np.float64)
@@ -156,7 +165,7 @@ def survey(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], *
 
     with ThreadPoolExecutor(max_workers=THREADS) as pool:
         list(pool.map(one, range(n)))
-    return Survey(lo, hi, max_depth, link)
+    return Survey(lo, hi, max_depth, link, count)
 
 
 def grid_for(count: int, extent: Sequence[float]) -> tuple[int, int, int]:
@@ -208,22 +217,38 @@ def references(s: Survey, box: tuple[tuple, tuple]) -> list[int]:
 
 def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
               sources: Sequence[Sequence[int]], resident: int, *, dedup: bool = True, margin: float | None = None,
-              **rules) -> TileResult:
+              max_undecided_share: float | None = MAX_UNDECIDED_SHARE, **rules) -> TileResult:
     """The points ``tile`` owns that are certain, exactly as
     :func:`~cider_pipeline.fuse.consistency.fuse_streamed` over all the views makes them (the
     same ``shapes``, ``load``, ``sources``, ``resident``, ``dedup`` and ``rules``:
     min_confidence, max_rel_depth_diff, max_reproj_error, min_views, max_normal_error), and in
     ``doubt`` what :func:`resolve` needs to settle the undecided ones.  ``margin``: how far
-    around the tile reference pixels are fused (default :data:`MARGIN_LINKS` link
-    distances): a wider one leaves fewer pixels undecided and costs more."""
+    around the tile reference pixels are fused first (default :data:`MARGIN_LINKS` link
+    distances): a wider one leaves fewer pixels undecided and costs more.  Where more than
+    ``max_undecided_share`` of the pixels of the views read (at least :data:`MIN_UNDECIDED_CAP`)
+    would be undecided, the run stops and starts again with twice the margin (None: never); over
+    all of space nothing is undecided, so this ends."""
     margin = MARGIN_LINKS * p.link if margin is None else float(margin)
-    box = run_box(p, tile, max(margin, 0.0))
-    refs = references(s, box)
-    region = Region(run=box, own=(tile.lo, tile.hi), link=p.link)
-    r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
+    margin = max(margin, 0.0)
+    tries, loads = 0, 0
+    while True:
+        tries += 1
+        box = run_box(p, tile, margin)
+        refs = references(s, box)
+        cap = None
+        if max_undecided_share is not None and not all(math.isinf(x) for x in box[0] + box[1]):
+            cap = max(MIN_UNDECIDED_CAP, int(max_undecided_share * s.valid[refs].sum()))
+        region = Region(run=box, own=(tile.lo, tile.hi), link=p.link, max_undecided=cap)
+        try:
+            r = fuse_streamed(shapes, load, sources, resident, dedup=dedup, refs=refs, region=region, **rules)
+        except TooUndecided:
+            margin = max(2 * margin, p.link)
+            continue
+        break
     per_view = {v: st for v, st in zip(refs, r.stats["per_view"]) if st["candidates"]}
+    # (loads: the views the last run read)
     return TileResult(tile.index, r.points, r.colors, r.normals, r.num_views, r.ref_views, r.ref_pixels,
-                      per_view, margin, r.loads, r.stats["undecided"], r.doubt or empty_doubt())
+                      per_view, margin, r.loads, r.stats["undecided"], r.doubt or empty_doubt(), tries)
 
 
 def empty_doubt() -> dict:
@@ -335,10 +360,11 @@ def merged_stats(parts: Sequence[TileResult], n_views: int) -> dict:
 
 def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], sources: Sequence[Sequence[int]],
                resident: int, grid: tuple[int, int, int] | int, *, dedup: bool = True, margin: float | None = None,
-               **rules) -> FusionResult:
+               max_undecided_share: float | None = MAX_UNDECIDED_SHARE, **rules) -> FusionResult:
     """:func:`fuse_streamed` (same arguments) in the tiles of ``grid`` (cells along x, y, z, or a
     count for :func:`grid_for`), one after another, in memory, their undecided pixels settled by
-    :func:`resolve`: the same points in the same order.  ``margin``: :func:`fuse_tile`'s.
+    :func:`resolve`: the same points in the same order.  ``margin``, ``max_undecided_share``:
+    :func:`fuse_tile`'s.
     ``stats`` also has ``tiles``: per tile its ``margin``, ``undecided`` pixels and certain points."""
     rules_survey = {k: rules[k] for k in ("max_rel_depth_diff", "max_reproj_error") if k in rules}
     s = survey(shapes, load, min_confidence=rules.get("min_confidence", 0.8),
@@ -348,16 +374,16 @@ def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps
         lo, hi = s.box()
         grid = grid_for(grid, hi - lo)
     p = plan(s, grid)
-    parts = [fuse_tile(p, s, t, shapes, load, sources, resident, dedup=dedup, margin=margin, **rules)
-             for t in p.tiles]
+    parts = [fuse_tile(p, s, t, shapes, load, sources, resident, dedup=dedup, margin=margin,
+                       max_undecided_share=max_undecided_share, **rules) for t in p.tiles]
     n = len(shapes)
     settled, settled_stats = resolve([q.doubt for q in parts], n)
     stats = merged_stats(parts + [settled], n)
     for v, st in settled_stats.items():
         for k, x in st.items():
             stats["per_view"][v][k] += x
-    stats["tiles"] = [{"index": q.index, "margin": q.margin, "undecided": q.undecided, "points": len(q.points)}
-                      for q in parts]
+    stats["tiles"] = [{"index": q.index, "margin": q.margin, "tries": q.tries, "undecided": q.undecided,
+                       "points": len(q.points)} for q in parts]
     chunks = list(merge(parts + [settled], n))
     if not chunks:
         z = np.zeros((0, 3), np.float32)

@@ -37,7 +37,7 @@ def assert_same(a, b):
 def test_tiles_give_the_one_piece_ply_bytes(city, grid, margin, tmp_path):
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
-    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin)
+    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin, max_undecided_share=None)
     assert len(one.points) > 5000
     assert_same(one, tiled)
     assert tiled.stats["per_view"] == one.stats["per_view"]
@@ -76,7 +76,8 @@ def test_with_no_margin_the_undecided_pixels_are_settled_across_tiles(city):
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
     p = tiles.plan(s, (3, 3, 1))
-    parts = [tiles.fuse_tile(p, s, t, shapes, load, sources, len(shapes), margin=0.0) for t in p.tiles]
+    parts = [tiles.fuse_tile(p, s, t, shapes, load, sources, len(shapes), margin=0.0, max_undecided_share=None)
+             for t in p.tiles]
     assert sum(q.undecided for q in parts) > 5000
     settled, _ = tiles.resolve([q.doubt for q in parts], len(shapes))
     assert len(settled.points) > 1000
@@ -94,14 +95,26 @@ def test_with_no_margin_the_undecided_pixels_are_settled_across_tiles(city):
     assert 0 < r.stats["undecided"] < parts[4].undecided
 
 
+def test_a_tile_with_too_much_undecided_grows_its_margin(city, monkeypatch):
+    """Allowed no undecided pixel, the tiles double their margin until they decide everything
+    themselves: the same points, none left to resolve."""
+    shapes, load, sources = city
+    one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
+    monkeypatch.setattr(tiles, "MIN_UNDECIDED_CAP", 0)
+    tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 3, 1), margin=0.0, max_undecided_share=0.0)
+    assert_same(one, tiled)
+    assert all(t["undecided"] == 0 for t in tiled.stats["tiles"])
+    assert max(t["tries"] for t in tiled.stats["tiles"]) >= 3
+
+
 def test_tiles_with_few_views_in_memory_and_without_the_kernel(city, monkeypatch):
     """Views dropped and read again keep their doubt as they keep their used pixels; the numpy
     code gives the same points."""
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1), margin=0.0))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (2, 2, 1), margin=0.0, max_undecided_share=None))
     monkeypatch.setattr(kernel, "KERNEL", None)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1), margin=0.0))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, 2, (3, 2, 1), margin=0.0, max_undecided_share=None))
 
 
 def test_without_dedup_the_first_margin_suffices(city):
@@ -151,7 +164,8 @@ def test_grid_for_cuts_the_longest_cells():
 def test_tiles_under_other_rules(city, rules):
     shapes, load, sources = city
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True, **rules)
-    assert_same(one, tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 2, 1), margin=0.0, **rules))
+    assert_same(one, tiles.fuse_tiled(shapes, load, sources, len(shapes), (3, 2, 1), margin=0.0,
+                                      max_undecided_share=None, **rules))
 
 
 def test_tiles_of_the_uneven_sphere():
@@ -164,7 +178,7 @@ def test_tiles_of_the_uneven_sphere():
 
     one = fuse_streamed(shapes, load, sources, len(shapes), pixels=True)
     for grid, margin in (((2, 2, 1), None), ((2, 2, 2), 0.0), (5, 0.1)):
-        tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin)
+        tiled = tiles.fuse_tiled(shapes, load, sources, len(shapes), grid, margin=margin, max_undecided_share=None)
         assert_same(one, tiled)
         assert tiled.stats["per_view"] == one.stats["per_view"]
 

@@ -29,7 +29,8 @@ The scheme:
    border may have been used from outside, and the doubt travels along the used-by links).
    The tile's own points whose decision is certain are the one-piece run's; for its own
    undecided pixels it keeps their counts, points and used-by links, and for its certain points
-   their links to pixels of other tiles;
+   their links to pixels of other tiles.  Where too much is undecided (chains of dependence
+   longer than the margin: many views over one region), it runs again with twice the margin;
 4. :func:`resolve`: the undecided pixels of all tiles settled in the order of the views from
    those links, as the one-piece run decides them (pure bookkeeping: no depth map is read);
 5. :func:`merge`: the tiles' points and the settled ones in the one-piece order (reference
@@ -37,7 +38,7 @@ The scheme:
 
 The tiles are independent: run one after another (bounded memory: a tile's views and points)
 or as cluster tasks (:mod:`cider_pipeline.fuse.cluster`).  The margin changes only how much is
-left to :func:`resolve` (none where chains of dependence are shorter than it), never the
+left to :func:`resolve` (nothing where chains of dependence are shorter than it), never the
 points.  Without dedup no decision depends on another and nothing is undecided.
 """
 from __future__ import annotations

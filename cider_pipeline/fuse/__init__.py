@@ -120,10 +120,10 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
     tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
     ``undecided``: the tiles' pixels they could not decide alone, ``settled_points``: the points
-    among them, :func:`~cider_pipeline.fuse.tiles.resolve`; ``max_tries``, ``margin_links``: the
-    widest margin a tile took, in link distances, ``views_read``: by all the tiles, a view read again counted again) and with
-    a cluster
-    ``cluster`` (``workers``, ``wall_seconds``).
+    among them, :func:`~cider_pipeline.fuse.tiles.resolve`; ``max_tries`` and ``margin_links``:
+    the most runs and the widest margin of a tile, in link distances; ``views_read``: by all the
+    tiles' last runs; ``survey_seconds``) and with a cluster ``cluster`` (``workers``,
+    ``wall_seconds``, ``start_seconds``).
     """
     grid_spec = parse_tiles(tiles) if tiles is not None else None
     t0 = time.time()

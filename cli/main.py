@@ -356,7 +356,8 @@ def depth(out, overwrite, **o):
 @click.option("--min-source-score", type=float, default=None, help=MIN_SOURCE_SCORE_HELP)
 @click.option("--output", type=click.Path(), default=None, help="PLY path (default OUT/fused.ply).")
 @click.option("--tiles", metavar="N|AxB[xC]", default=None,
-              help="Fuse in tiles of space, one after another: about N tiles, or a grid of AxB (x, y) or AxBxC; "
+              help="Fuse in tiles of space, one after another: N tiles (or the few more a grid needs, the "
+                   "longest cells cut first), or a grid of AxB (x, y) or AxBxC; "
                    "the same PLY bytes as one piece, memory of a tile's views and points. An interrupted run "
                    "resumes with the tiles not done. See docs/CLUSTER.md.")
 @click.option("--cluster", metavar="ray[=ADDRESS]", default=None,
@@ -364,7 +365,7 @@ def depth(out, overwrite, **o):
                    "joins a running one (the workspace on storage every node sees, at the same path; needs "
                    "cider-mvs[cluster]); --tiles defaults to 2 per worker. The same PLY bytes.")
 @click.option("--workers", type=int, default=None,
-              help="With --cluster: tiles fused at once (default: the cluster's CPUs / threads).")
+              help="With --cluster: tiles fused at once (default: the cluster's CPUs).")
 @click.option("--overwrite", is_flag=True, help="Fuse again even when the PLY is up to date.")
 @handle_errors
 def fuse(out, output, overwrite, tiles, cluster, workers, **o):

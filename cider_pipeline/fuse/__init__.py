@@ -109,7 +109,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     mask are fused whole, with a warning.
 
     ``tiles``: fuse in tiles of space, one after another (memory: a tile's views and points):
-    a count (about that many, :func:`~cider_pipeline.fuse.tiles.grid_for`), a grid ``(nx, ny,
+    a count (that many or the few more a grid needs, :func:`~cider_pipeline.fuse.tiles.grid_for`), a grid ``(nx, ny,
     nz)`` or its text (``"9"``, ``"3x3"``, ``"3x3x1"``, :func:`parse_tiles`).  ``cluster``: a
     :class:`~cider_pipeline.depth_cluster.RayCluster`: the tiles run as its tasks (default
     ``tiles``: 2 per worker).  Either way the PLY is the bytes of a run in one piece

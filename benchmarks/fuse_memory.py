@@ -12,7 +12,7 @@ apart, each looking down at a point 0.3 beside it, the exact depth of the plane:
 patch of the ground, as in an aerial survey.  Depth maps ``--size`` (default 160x120 depth
 pixels), confidence 1, a colour map, and as sources the 10 nearest views (along the spiral; on the
 grid).  Then one child process per N and per entry of ``--tiles`` (0: one piece, else ``cider fuse
---tiles T``) runs ``fuse.main`` on it; reported: its peak RSS (``ru_maxrss``), its RSS before
+--tiles T``; ``mem=SIZE``: ``--max-memory SIZE``) runs ``fuse.main`` on it; reported: its peak RSS (``ru_maxrss``), its RSS before
 fusing (Python, numpy, torch imported), the difference (fusion's own), the points, the seconds
 and the PLY's content hash (the same in every row of a workspace).  The depth maps are small, so
 that 1,000 views stay quick; fusion's memory per view grows with the pixels of a view.
@@ -142,7 +142,12 @@ def child(root: Path, tiles: str) -> None:
 
     base = _rss()
     t = time.perf_counter()
-    s = fuse.main(root, progress=False, overwrite=True, tiles=None if tiles == "0" else tiles)
+    if tiles.startswith("mem="):  # cider fuse --max-memory
+        from cider_pipeline.device import parse_memory
+
+        s = fuse.main(root, progress=False, overwrite=True, max_memory=parse_memory(tiles[4:]))
+    else:
+        s = fuse.main(root, progress=False, overwrite=True, tiles=None if tiles == "0" else tiles)
     seconds = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(json.dumps({"base_bytes": base, "peak_bytes": peak, "fusion_bytes": peak - base,
@@ -155,7 +160,8 @@ def main():
     ap.add_argument("--views", default="100,300,1000")
     ap.add_argument("--size", default="160x120", help="depth map WxH")
     ap.add_argument("--scene", choices=["sphere", "ground"], default="sphere")
-    ap.add_argument("--tiles", default="0", help="comma-separated: 0 (one piece) or cider fuse --tiles values")
+    ap.add_argument("--tiles", default="0",
+                    help="comma-separated: 0 (one piece), cider fuse --tiles values, or mem=SIZE (--max-memory SIZE)")
     ap.add_argument("--tiles-of", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "fuse_memory.json")
     ap.add_argument("--child", type=Path, help=argparse.SUPPRESS)

@@ -225,7 +225,7 @@ def _run_depth(out, o, overwrite):
                       cluster=cluster)
 
 
-def _run_fuse(out, o, overwrite, output=None, tiles=None, cluster=None):
+def _run_fuse(out, o, overwrite, output=None, tiles=None, cluster=None, max_memory=None):
     with signals_held():
         from cider_pipeline import fuse
 
@@ -233,7 +233,7 @@ def _run_fuse(out, o, overwrite, output=None, tiles=None, cluster=None):
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
                      max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"),
                      output=output, overwrite=overwrite,
-                     masks=o.get("masks"), tiles=tiles, cluster=cluster)
+                     masks=o.get("masks"), tiles=tiles, cluster=cluster, max_memory=max_memory)
 
 
 def _report_sfm(s):
@@ -366,9 +366,12 @@ def depth(out, overwrite, **o):
                    "cider-mvs[cluster]); --tiles defaults to 2 per worker. The same PLY bytes.")
 @click.option("--workers", type=int, default=None,
               help="With --cluster: tiles fused at once (default: the cluster's CPUs).")
+@click.option("--max-memory", default=None,
+              help="Instead of --tiles: a memory budget of fusion (of each task with --cluster), e.g. 2G: as many "
+                   "tiles as keep a tile's estimate within it (the views' tables and at most a point per pixel).")
 @click.option("--overwrite", is_flag=True, help="Fuse again even when the PLY is up to date.")
 @handle_errors
-def fuse(out, output, overwrite, tiles, cluster, workers, **o):
+def fuse(out, output, overwrite, tiles, cluster, workers, max_memory, **o):
     """Fuse the depth maps of the workspace OUT into a coloured point cloud (PLY).
 
     A pixel is kept when its confidence is at least --min-confidence and it is geometrically
@@ -377,10 +380,12 @@ def fuse(out, output, overwrite, tiles, cluster, workers, **o):
     """
     with signals_held():
         from cider_pipeline import depth_cluster
+        from cider_pipeline.device import parse_memory
 
     cluster = depth_cluster.parse_cluster(cluster, workers)
     with running(out, create=False):
-        _report_fuse(_run_fuse(out, o, overwrite, output, tiles=tiles, cluster=cluster))
+        _report_fuse(_run_fuse(out, o, overwrite, output, tiles=tiles, cluster=cluster,
+                               max_memory=parse_memory(max_memory)))
 
 
 MESH_PRESET_HELP = ("Mesh preset: the Poisson grid's cells about 2 median point spacings wide and at most 200k "

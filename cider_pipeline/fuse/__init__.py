@@ -93,7 +93,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
          max_reproj_error: float | None = None, min_source_score: float | None = None,
          max_normal_error: float | None = None, output=None,
-         overwrite: bool = False, progress: bool = True, masks=None, tiles=None, cluster=None) -> dict:
+         overwrite: bool = False, progress: bool = True, masks=None, tiles=None, cluster=None,
+         max_memory: int | None = None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
 
     Each view is checked against the sources ``cider depth`` gives it: those of ``pair.txt``
@@ -112,8 +113,11 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     a count (that many or the few more a grid needs, :func:`~cider_pipeline.fuse.tiles.grid_for`), a grid ``(nx, ny,
     nz)`` or its text (``"9"``, ``"3x3"``, ``"3x3x1"``, :func:`parse_tiles`).  ``cluster``: a
     :class:`~cider_pipeline.depth_cluster.RayCluster`: the tiles run as its tasks (default
-    ``tiles``: 2 per worker).  Either way the PLY is the bytes of a run in one piece
-    (:mod:`cider_pipeline.fuse.tiles`), so the record does not tell them apart.
+    ``tiles``: 2 per worker).  ``max_memory`` (bytes; instead of ``tiles``): as many tiles as
+    keep a tile's estimated memory within it (:func:`~cider_pipeline.fuse.tiles.grid_for_memory`:
+    the views' tables and at most a point per pixel of the tile).  Either way the PLY is the bytes
+    of a run in one piece (:mod:`cider_pipeline.fuse.tiles`), so the record does not tell them
+    apart.
 
     Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
@@ -126,6 +130,12 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     ``wall_seconds``, ``start_seconds``).
     """
     grid_spec = parse_tiles(tiles) if tiles is not None else None
+    if max_memory is not None:
+        if grid_spec is not None:
+            raise CiderError("give --tiles or --max-memory, not both")
+        if int(max_memory) <= 0:
+            raise CiderError(f"--max-memory must be positive, got {max_memory}")
+        grid_spec = ("memory", int(max_memory))
     t0 = time.time()
     root = Path(workspace_dir)
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
@@ -306,6 +316,11 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
 
     def make_job(workers: int | None):
         spec = grid_spec if grid_spec is not None else 2 * (workers or 1)
+        if isinstance(spec, tuple) and spec[0] == "memory":
+            try:
+                spec = tiling.grid_for_memory(s, sources, shapes, resident, spec[1])
+            except ValueError as e:
+                raise CiderError(f"--max-memory {spec[1] / 2**20:.1f} MiB is too little: {e}") from None
         grid = tiling.grid_for(spec, hi - lo) if isinstance(spec, int) else spec
         p = tiling.plan(s, grid)
         job = tile_parts.TileJob(str(root.resolve()), views, mask_files, shapes, sources, resident, rules, s, p,

@@ -240,7 +240,8 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     if any(b <= a for a, b in zip(refs, refs[1:])):
         raise ValueError("fuse_streamed: refs must be ascending, without repeats")
     need = [[r] + [int(s) for s in sources[r]] for r in refs]  # per position in refs
-    capacity = min(n, max([resident] + [len(set(x)) for x in need]))
+    needed = set().union(*need) if need else set()
+    capacity = max(1, min(len(needed), max([resident] + [len(set(x)) for x in need])))  # no slot for a view never read
     V = _Views(shapes, capacity, region if dedup else None)
     uses: list[list[int]] = [[] for _ in range(n)]  # the positions in refs that need each view, in order
     for k, x in enumerate(need):

@@ -182,6 +182,65 @@ def grid_for(count: int, extent: Sequence[float]) -> tuple[int, int, int]:
     return tuple(cuts)
 
 
+#: memory of fusion per depth pixel of the views it holds (its tables: a point and a normal in
+#: float64, colours, flags) and per point it holds (the points, colours, normals and counts, and
+#: their concatenation), measured: 440 MiB for 8.4 million pixels, 84-88 bytes a point beyond
+#: them (docs/BENCHMARKS.md, "Fusion in tiles"; 1,000 views of 160x120)
+BYTES_PER_RESIDENT_PIXEL = 55
+BYTES_PER_POINT = 90
+
+
+def own_pixels(s: Survey, p: Plan) -> np.ndarray:
+    """An estimate of each tile's own valid pixels: every view's spread evenly over its box."""
+    has = s.has_pixels
+    lo, hi, count = s.lo[has], s.hi[has], s.valid[has].astype(np.float64)
+    out = np.zeros(len(p.tiles))
+    ext = hi - lo
+    for k, t in enumerate(p.tiles):
+        frac = np.ones(len(count))
+        for j in range(3):
+            a, b = np.maximum(lo[:, j], t.lo[j]), np.minimum(hi[:, j], t.hi[j])
+            flat = ext[:, j] <= 1e-12 * (1 + np.abs(lo[:, j]))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                f = np.where(flat, (lo[:, j] >= t.lo[j]) & (lo[:, j] < t.hi[j]), np.clip(b - a, 0, None) / ext[:, j])
+            frac *= f
+        out[k] = float(np.sum(count * frac))
+    return out
+
+
+def memory_estimate(s: Survey, p: Plan, sources: Sequence[Sequence[int]], shapes: Sequence[tuple[int, int]],
+                    resident: int) -> np.ndarray:
+    """Each tile's estimated peak memory (bytes) at its first margin: the tables of the views it
+    holds (its references and their sources, at most ``resident`` of the largest view's size) and
+    at most one point per own valid pixel (:func:`own_pixels`; dedup makes far fewer)."""
+    slot = max([h * w for h, w in shapes] + [1])
+    pts = own_pixels(s, p)
+    out = np.zeros(len(p.tiles))
+    for k, t in enumerate(p.tiles):
+        refs = references(s, run_box(p, t, MARGIN_LINKS * p.link))
+        views = set(refs).union(*[sources[r] for r in refs]) if refs else set()
+        need = max([len(set([r] + list(sources[r]))) for r in refs] + [1])
+        out[k] = BYTES_PER_RESIDENT_PIXEL * slot * min(len(views), max(resident, need)) + BYTES_PER_POINT * pts[k]
+    return out
+
+
+def grid_for_memory(s: Survey, sources: Sequence[Sequence[int]], shapes: Sequence[tuple[int, int]], resident: int,
+                    budget: int, max_tiles: int = 4096) -> tuple[int, int, int]:
+    """The grid (:func:`grid_for`) of the fewest of 1, 2, 4, 8, ... tiles whose every tile's
+    :func:`memory_estimate` fits ``budget`` bytes; ValueError where ``max_tiles`` tiles do not
+    (the views' tables of a reference and its sources are the least)."""
+    lo, hi = s.box()
+    n, best = 1, None
+    while n <= max_tiles:
+        grid = grid_for(n, hi - lo)
+        est = memory_estimate(s, plan(s, grid), sources, shapes, resident).max(initial=0)
+        best = est if best is None else min(best, est)
+        if est <= budget:
+            return grid
+        n *= 2
+    raise ValueError(f"a tile takes at least about {best / 2**20:.0f} MiB (up to {max_tiles} tiles tried)")
+
+
 def plan(s: Survey, grid: tuple[int, int, int]) -> Plan:
     """The tiles of a ``grid`` (cells along x, y, z) over the scene's box of ``s``."""
     if len(grid) != 3 or any(int(g) < 1 for g in grid):

@@ -196,3 +196,25 @@ def test_reference_pixels_are_the_points_pixels():
     d = depth[v, u].astype(np.float64)
     expected = np.stack([(u + 0.5 - 20) / 50 * d, (v + 0.5 - 15) / 50 * d, d], axis=1)
     assert np.allclose(r.points, expected, rtol=1e-6)
+
+
+def test_memory_estimate_and_the_grid_for_a_budget(city):
+    shapes, load, sources = city
+    s = tiles.survey(shapes, load, min_confidence=0.8, max_rel_depth_diff=0.01, max_reproj_error=1.0)
+    total = s.valid.sum()
+    for grid in ((1, 1, 1), (2, 2, 1), (3, 2, 2)):  # each view's pixels are shared out whole
+        assert tiles.own_pixels(s, tiles.plan(s, grid)).sum() == pytest.approx(total)
+    # one tile: every view's tables (all 24 fit in 30 resident) and a point per valid pixel
+    one = tiles.memory_estimate(s, tiles.plan(s, (1, 1, 1)), sources, shapes, 30)
+    assert one[0] == pytest.approx(tiles.BYTES_PER_RESIDENT_PIXEL * 48 * 36 * 24 + tiles.BYTES_PER_POINT * total)
+    # at most 10 views resident: their tables only
+    assert tiles.memory_estimate(s, tiles.plan(s, (1, 1, 1)), sources, shapes, 10)[0] == pytest.approx(
+        tiles.BYTES_PER_RESIDENT_PIXEL * 48 * 36 * 10 + tiles.BYTES_PER_POINT * total)
+    assert tiles.grid_for_memory(s, sources, shapes, 30, int(one[0])) == (1, 1, 1)
+    grids = [tiles.grid_for_memory(s, sources, shapes, 30, int(f * one[0])) for f in (0.9, 0.6, 0.45)]
+    counts = [np.prod(g) for g in grids]
+    assert 1 < counts[0] <= counts[1] <= counts[2]
+    for g, f in zip(grids, (0.9, 0.6, 0.45)):
+        assert tiles.memory_estimate(s, tiles.plan(s, g), sources, shapes, 30).max() <= f * one[0]
+    with pytest.raises(ValueError):
+        tiles.grid_for_memory(s, sources, shapes, 30, 1000)

@@ -131,3 +131,15 @@ def test_a_part_with_a_changed_byte_is_fused_again(sphere_ws, monkeypatch):
     monkeypatch.setattr(parts, "run_tile", real)
     assert fuse.main(root, progress=False, tiles=4, overwrite=True)["tiles"]["resumed"] == 0
     assert (root / ws.FUSED).read_bytes() == one_bytes
+
+
+def test_max_memory_picks_the_tiles(sphere_ws):
+    root, one_bytes, _ = sphere_ws
+    s = fuse.main(root, progress=False, max_memory=2 ** 30, overwrite=True)  # room for one tile
+    assert s["tiles"]["count"] == 1 and (root / ws.FUSED).read_bytes() == one_bytes
+    s = fuse.main(root, progress=False, max_memory=1_700_000, overwrite=True)  # tables of 8 views: 1.35 MB
+    assert s["tiles"]["count"] > 1 and (root / ws.FUSED).read_bytes() == one_bytes
+    code, out = run("fuse", root, "--max-memory", "100K", "--overwrite")
+    assert code != 0 and "--max-memory" in one_line_error(out)
+    code, out = run("fuse", root, "--max-memory", "1G", "--tiles", 4, "--overwrite")
+    assert code != 0 and "not both" in one_line_error(out)

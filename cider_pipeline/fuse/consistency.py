@@ -99,8 +99,8 @@ class Region:
     points (``own``'s points whose decision is certain) are exactly its points there.
     ``stats["undecided"]`` counts the pixels of ``own`` whose state (fused, or already fused)
     could not be decided (past ``max_undecided`` the run stops with :class:`TooUndecided`,
-    before their records take much memory); ``FusionResult.doubt`` holds what settles them together with the
-    other parts' (:func:`cider_pipeline.fuse.tiles.resolve`): the undecided pixels (``ids``:
+    before their records take much memory); ``FusionResult.doubt`` holds what settles them
+    together with the other parts' (:func:`cider_pipeline.fuse.tiles.resolve`): the undecided pixels (``ids``:
     with enough consistent sources, their points in ``points``, ``colors``, ``normals``,
     ``count``; ``low``: without), and used-by links ``src`` -> ``dst`` (pixels as ``view << 32 |
     flat pixel``; ``certain``: from a point emitted for certain): all of the undecided points',
@@ -110,7 +110,6 @@ class Region:
     own: tuple
     link: float
     max_undecided: int | None = None  # more undecided pixels of ``own`` than this: TooUndecided, at once
-
 
     def inside(self, X: np.ndarray, box: tuple) -> np.ndarray:
         """(N,) whether each column of the (3, N) points ``X`` lies in ``box``."""

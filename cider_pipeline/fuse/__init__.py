@@ -367,6 +367,10 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
     for v, st in settled_stats.items():
         for k, x in st.items():
             per_view[v][k] += x
+    whole = sum(bool(m.get("whole_scene")) for m in metas.values())
+    if whole and len(metas) > 1:
+        logger.warning("%d of %d tiles had to fuse the whole scene to decide their points (every view sees much of "
+                       "it: long chains of dependence); fusing in one piece is faster here", whole, len(metas))
     link = job.plan.link
     extra["tiles"] = {"grid": list(job.plan.grid), "count": len(job.plan.tiles),
                       "resumed": len(job.plan.tiles) - len(todo),

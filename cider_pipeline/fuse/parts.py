@@ -103,7 +103,7 @@ def job_key(settings: dict, inputs: dict, grid: tuple) -> str:
 def run_tile(job: TileJob, index: int) -> dict:
     """Fuse tile ``index`` of ``job`` and write its part (kept where it is done already); returns
     its meta: ``index``, ``points`` (certain), ``margin`` and ``tries`` (:func:`~cider_pipeline.fuse.tiles.fuse_tile`),
-    ``undecided`` (pixels), ``loads`` (views
+    ``undecided`` (pixels), ``whole_scene`` (its last run covered all of space), ``loads`` (views
     read), ``references`` (views with pixels of the tile), ``seconds``, ``per_view``,
     ``view_counts``, ``fingerprint`` (of the points file) and ``doubt_fingerprint``."""
     part = job.part(index)
@@ -117,7 +117,7 @@ def run_tile(job: TileJob, index: int) -> dict:
     rec["p"], rec["c"], rec["n"], rec["k"], rec["r"], rec["q"] = (r.points, r.colors, r.normals, r.num_views,
                                                                   r.ref_views, r.ref_pixels)
     meta = {"index": index, "points": len(rec), "margin": r.margin, "tries": r.tries, "loads": r.loads,
-            "undecided": r.undecided, "references": len(r.per_view),
+            "undecided": r.undecided, "references": len(r.per_view), "whole_scene": r.whole,
             "seconds": round(time.perf_counter() - t0, 3),
             "per_view": {str(v): s for v, s in r.per_view.items()},
             "view_counts": r.view_counts(len(job.shapes)).tolist()}

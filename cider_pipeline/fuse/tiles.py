@@ -131,6 +131,7 @@ class TileResult:
     undecided: int = 0  # own pixels left undecided (settled by resolve)
     doubt: dict = field(default_factory=lambda: empty_doubt())
     tries: int = 1  # runs (the margin doubled after each but the last)
+    whole: bool = False  # the last run covered all of space (the margin grew past the scene's box)
 
     def view_counts(self, n_views: int) -> np.ndarray:
         """(n_views,) points per reference view."""
@@ -277,7 +278,7 @@ def references(s: Survey, box: tuple[tuple, tuple]) -> list[int]:
 
 def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
               sources: Sequence[Sequence[int]], resident: int, *, dedup: bool = True, margin: float | None = None,
-              max_undecided_share: float | None = MAX_UNDECIDED_SHARE, **rules) -> TileResult:
+              max_undecided_share: float | None = -1.0, **rules) -> TileResult:
     """The points ``tile`` owns that are certain, exactly as
     :func:`~cider_pipeline.fuse.consistency.fuse_streamed` over all the views makes them (the
     same ``shapes``, ``load``, ``sources``, ``resident``, ``dedup`` and ``rules``:
@@ -286,10 +287,12 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
     around the tile reference pixels are fused first (default :data:`MARGIN_LINKS` link
     distances): a wider one leaves fewer pixels undecided and costs more.  Where more than
     ``max_undecided_share`` of the pixels of the views read (at least :data:`MIN_UNDECIDED_CAP`)
-    would be undecided, the run stops and starts again with twice the margin (None: never); over
-    all of space nothing is undecided, so this ends."""
+    would be undecided, the run stops and starts again with twice the margin (None: never;
+    negative: :data:`MAX_UNDECIDED_SHARE`); over all of space nothing is undecided, so this ends."""
     margin = MARGIN_LINKS * p.link if margin is None else float(margin)
     margin = max(margin, 0.0)
+    if max_undecided_share is not None and max_undecided_share < 0:
+        max_undecided_share = MAX_UNDECIDED_SHARE
     tries, loads = 0, 0
     while True:
         tries += 1
@@ -308,7 +311,8 @@ def fuse_tile(p: Plan, s: Survey, tile: Tile, shapes: Sequence[tuple[int, int]],
     per_view = {v: st for v, st in zip(refs, r.stats["per_view"]) if st["candidates"]}
     # (loads: the views the last run read)
     return TileResult(tile.index, r.points, r.colors, r.normals, r.num_views, r.ref_views, r.ref_pixels,
-                      per_view, margin, r.loads, r.stats["undecided"], r.doubt or empty_doubt(), tries)
+                      per_view, margin, r.loads, r.stats["undecided"], r.doubt or empty_doubt(), tries,
+                      all(math.isinf(x) for x in box[0] + box[1]))
 
 
 def empty_doubt() -> dict:
@@ -420,7 +424,7 @@ def merged_stats(parts: Sequence[TileResult], n_views: int) -> dict:
 
 def fuse_tiled(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps], sources: Sequence[Sequence[int]],
                resident: int, grid: tuple[int, int, int] | int, *, dedup: bool = True, margin: float | None = None,
-               max_undecided_share: float | None = MAX_UNDECIDED_SHARE, **rules) -> FusionResult:
+               max_undecided_share: float | None = -1.0, **rules) -> FusionResult:
     """:func:`fuse_streamed` (same arguments) in the tiles of ``grid`` (cells along x, y, z, or a
     count for :func:`grid_for`), one after another, in memory, their undecided pixels settled by
     :func:`resolve`: the same points in the same order.  ``margin``, ``max_undecided_share``:

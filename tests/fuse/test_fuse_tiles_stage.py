@@ -3,6 +3,7 @@ the PLY bytes and the record's statistics of a run in one piece, tiles kept on d
 merge so that an interrupted run resumes with the tiles not done, bad options one-line errors,
 and a real local Ray cluster of two workers giving the local run's bytes."""
 import importlib.util
+import logging
 
 import pytest
 
@@ -143,3 +144,15 @@ def test_max_memory_picks_the_tiles(sphere_ws):
     assert code != 0 and "--max-memory" in one_line_error(out)
     code, out = run("fuse", root, "--max-memory", "1G", "--tiles", 4, "--overwrite")
     assert code != 0 and "not both" in one_line_error(out)
+
+
+def test_tiles_that_must_fuse_the_whole_scene_say_so(sphere_ws, monkeypatch, caplog):
+    """A margin past the scene's box: every tile fuses the whole scene (nothing undecided), the
+    same bytes, and a warning that one piece is faster."""
+    root, one_bytes, _ = sphere_ws
+    monkeypatch.setattr(tiling, "MARGIN_LINKS", 1000.0)
+    with caplog.at_level(logging.WARNING, logger="cider"):
+        s = fuse.main(root, progress=False, tiles=4, overwrite=True)
+    assert (root / ws.FUSED).read_bytes() == one_bytes
+    assert s["tiles"]["undecided"] == 0
+    assert "4 of 4 tiles had to fuse the whole scene" in caplog.text

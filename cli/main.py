@@ -378,14 +378,18 @@ def fuse(out, output, overwrite, tiles, cluster, workers, max_memory, **o):
     consistent (relative depth difference and reprojection error below the limits) in at
     least --min-views views, the reference view itself counted.
     """
-    with signals_held():
-        from cider_pipeline import depth_cluster
-        from cider_pipeline.device import parse_memory
-
-    cluster = depth_cluster.parse_cluster(cluster, workers)
+    # the cluster's and the memory parser's modules import torch (~230 MB): only when asked for
+    if cluster is not None or workers is not None:
+        with signals_held():
+            from cider_pipeline import depth_cluster
+        cluster = depth_cluster.parse_cluster(cluster, workers)
+    if max_memory is not None:
+        with signals_held():
+            from cider_pipeline.device import parse_memory
+        max_memory = parse_memory(max_memory)
     with running(out, create=False):
         _report_fuse(_run_fuse(out, o, overwrite, output, tiles=tiles, cluster=cluster,
-                               max_memory=parse_memory(max_memory)))
+                               max_memory=max_memory))
 
 
 MESH_PRESET_HELP = ("Mesh preset: the Poisson grid's cells about 2 median point spacings wide and at most 200k "

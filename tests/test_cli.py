@@ -170,3 +170,17 @@ def test_sfm_that_registers_too_few_images(tmp_path):
     # no model at all (what COLMAP finds for these three), or one of fewer than 3 images
     assert line.startswith(f"error: {p}: SfM found no model") or line.startswith(f"error: {p}: SfM registered only")
     assert (tmp_path / "out" / "keep.txt").read_text() == "earlier results"
+
+
+def test_fuse_does_not_import_torch_without_a_cluster_or_memory_budget(tmp_path):
+    # torch (~230 MB resident) is the depth stage's; fusion in one piece must not pay for it
+    code = ("import sys\n"
+            "from cli.entry import main\n"
+            "try:\n"
+            f"    main(['fuse', {str(tmp_path / 'none')!r}])\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            "print('torch' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=os.path.dirname(
+        os.path.dirname(os.path.abspath(__file__))))
+    assert r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr

@@ -175,11 +175,12 @@ def depth_options(f):
 
 def fuse_options(f):
     opts = [
-        click.option("--fuse-preset", type=click.Choice(["fast", "default", "normals", "high"]), default="default",
-                     show_default=True,
-                     help="Fusion preset: 'default' the paper's rules; 'normals' adds COLMAP's normal "
-                          "check (10 deg: fewer points, a higher F-score on every benchmark set); 'fast' "
-                          "checks 5 sources; 'high' is stricter."),
+        click.option("--fuse-preset", type=click.Choice(["fast", "default", "paper", "normals", "high"]),
+                     default="default", show_default=True,
+                     help="Fusion preset: 'default' the paper's rules and the free-space check; 'paper' "
+                          "the paper's rules alone; 'normals' adds COLMAP's normal check (10 deg: fewer "
+                          "points, a higher F-score on every benchmark set); 'fast' checks 5 sources; "
+                          "'high' is stricter."),
         click.option("--min-views", type=int, default=None,
                      help="Keep a pixel consistent in at least this many views, the reference itself "
                           "counted (default 3: the reference and two sources)."),
@@ -192,6 +193,9 @@ def fuse_options(f):
         click.option("--max-normal-error", type=float, default=None,
                      help="Largest angle in degrees between a consistent view's normal and the "
                           "reference's (default: none; 10 with --fuse-preset normals; 0 turns it off)."),
+        click.option("--free-space-margin", type=float, default=None,
+                     help="Drop a fused point lying in front of the confident surface of 2 views by more "
+                          "than this relative depth (default 0.0075; 0 turns the free-space check off)."),
         click.option("--masks", type=click.Path(), default=None,
                      help="Folder of object masks, one image per photo (same name or stem; white = keep): "
                           "pixels outside are not fused (a depth pixel must lie wholly inside its mask)."),
@@ -231,7 +235,8 @@ def _run_fuse(out, o, overwrite, output=None):
 
     return fuse.main(out, o["fuse_preset"], min_confidence=o["min_confidence"], min_views=o["min_views"],
                      max_rel_depth_diff=o["max_depth_diff"], max_reproj_error=o["max_reproj_error"],
-                     max_normal_error=o["max_normal_error"], min_source_score=o.get("min_source_score"),
+                     max_normal_error=o["max_normal_error"], free_space_margin=o["free_space_margin"],
+                     min_source_score=o.get("min_source_score"),
                      output=output, overwrite=overwrite,
                      masks=o.get("masks"))
 
@@ -300,7 +305,9 @@ def _report_depth(s):
 
 
 def _report_fuse(s):
-    click.echo(f"fuse: {s.get('num_points', 0)} points written to {s.get('output')}")
+    click.echo(f"fuse: {s.get('num_points', 0)} points written to {s.get('output')}"
+               + (f" ({s['free_space_dropped']} in front of the surfaces of other views dropped)"
+                  if s.get("free_space_dropped") else ""))
     hist = s.get("views_histogram") or {}
     if hist:
         click.echo("  points by number of consistent views: " +
@@ -357,7 +364,9 @@ def fuse(out, output, overwrite, **o):
 
     A pixel is kept when its confidence is at least --min-confidence and it is geometrically
     consistent (relative depth difference and reprojection error below the limits) in at
-    least --min-views views, the reference view itself counted.
+    least --min-views views, the reference view itself counted. Then the free-space check
+    drops the points that lie in front of the confident surface of two views by more than
+    --free-space-margin (silhouette halos; --fuse-preset paper or a margin of 0: no check).
     """
     with running(out, create=False):
         _report_fuse(_run_fuse(out, o, overwrite, output))

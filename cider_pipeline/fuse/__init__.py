@@ -11,6 +11,9 @@ The stage (:func:`main`, ``cider fuse``), step by step:
    checked against the sources ``cider depth`` gave it; a view's depth, confidence, camera,
    mask and colours are read (in threads) when a reference needs them, and dropped when memory
    (:data:`RESIDENT_PIXELS`) is needed for others, so memory does not grow with the views;
+4. the free-space check (the ``default`` preset) drops the fused points that lie in front of the
+   surface of at least two views (:mod:`~cider_pipeline.fuse.consistency`, step 5), every view
+   read once more where it is no longer in memory;
 5. the PLY and the record are written.
 
 Where things are:
@@ -59,17 +62,24 @@ _PAPER = {
     "max_normal_error": None,
 }
 
+#: MVSNet's rules plus the free-space check (:mod:`~cider_pipeline.fuse.consistency`, step 5):
+#: a fused point in front of the surface of 2 views by more than 0.75 % is dropped (silhouette
+#: halos; docs/BENCHMARKS.md, "The free-space check")
+_DEFAULT = {**_PAPER, "free_space_margin": 0.0075, "free_space_views": 2}
+
 confs = {
-    "default": dict(_PAPER),
+    "default": dict(_DEFAULT),
+    # The MVSNet paper's rules alone (no free-space check): more points, halos along silhouettes.
+    "paper": {**_PAPER, "free_space_margin": None, "free_space_views": 2},
     # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
     # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
     # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
     # benchmark set (docs/BENCHMARKS.md, "The normal check").
-    "normals": {**_PAPER, "max_normal_error": 10.0},
+    "normals": {**_DEFAULT, "max_normal_error": 10.0},
     # Half the source views checked per reference: faster.
-    "fast": {**_PAPER, "num_sources": 5},
+    "fast": {**_DEFAULT, "num_sources": 5},
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
-    "high": {**_PAPER, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
+    "high": {**_DEFAULT, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
 }
 
 #: depth pixels of views fusion holds in memory at once (at least a reference and its sources):
@@ -80,13 +90,14 @@ RESIDENT_PIXELS = 1 << 23
 
 #: settings that records written before they existed lack, with the value that behaves as
 #: those records did: left out of the record while they have it, so such a record stays valid
-_RECORDED_SINCE = {"max_normal_error": None}
+_RECORDED_SINCE = {"max_normal_error": None, "free_space_margin": None, "free_space_views": 2}
 
 
 def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
          max_reproj_error: float | None = None, min_source_score: float | None = None,
-         max_normal_error: float | None = None, output=None,
+         max_normal_error: float | None = None, free_space_margin: float | None = None,
+         free_space_views: int | None = None, output=None,
          overwrite: bool = False, progress: bool = True, masks=None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
 
@@ -94,16 +105,17 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     scoring at least ``min_source_score`` times the best one (:func:`~cider_pipeline.views.select_sources`),
     up to ``num_sources``, among the views with depth maps.
 
-    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check
-    (:mod:`cider_pipeline.fuse.consistency`).
+    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check,
+    ``free_space_margin`` (relative depth; 0 = off) and ``free_space_views`` its free-space
+    check (:mod:`cider_pipeline.fuse.consistency`).
 
     ``masks``: a folder of object masks (one image per view, see
     :func:`~cider_pipeline.raster.find_masks`; white = object): pixels outside a view's mask are
     neither fused nor used as evidence (COLMAP's ``StereoFusion.mask_path``).  Views without a
     mask are fused whole, with a warning.
 
-    Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
-    views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
+    Returns a summary: ``output``, ``num_points``, ``free_space_dropped`` (points the free-space
+    check dropped; None when off), ``views_histogram`` ``{k: points from k views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept).
     """
     t0 = time.time()
@@ -111,7 +123,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
                                 "max_rel_depth_diff": max_rel_depth_diff,
                                 "max_reproj_error": max_reproj_error, "min_source_score": min_source_score,
-                                "max_normal_error": max_normal_error})
+                                "max_normal_error": max_normal_error, "free_space_margin": free_space_margin,
+                                "free_space_views": free_space_views})
     output = root / ws.FUSED if output is None else Path(output)
     with running(root, create=False):
         present, missing = _views_with_depth(root)
@@ -136,6 +149,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         summary = {
             "output": str(output),
             "num_points": result.stats["num_points"],
+            "free_space_dropped": result.stats["free_space_dropped"],
             "views_histogram": result.stats["views_histogram"],
             "num_views": len(present),
             "skipped_views": [v.name for v in missing],
@@ -173,6 +187,13 @@ def _settings(conf: str, overrides: dict) -> dict:
     if mne is not None and not float(mne) >= 0:
         raise CiderError(f"max_normal_error must be an angle in degrees (0 turns the check off), got {mne}")
     settings["max_normal_error"] = None if mne is None or float(mne) == 0 else float(mne)  # 0: off
+    fsm = settings["free_space_margin"]
+    if fsm is not None and not 0 <= float(fsm) < 1:
+        raise CiderError(f"free_space_margin must be a relative depth in [0, 1) (0 turns the check off), got {fsm}")
+    settings["free_space_margin"] = None if fsm is None or float(fsm) == 0 else float(fsm)  # 0: off
+    settings["free_space_views"] = int(settings["free_space_views"])
+    if settings["free_space_views"] < 1:
+        raise CiderError(f"free_space_views must be at least 1, got {settings['free_space_views']}")
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
     return settings
@@ -223,7 +244,7 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
     position = {v.index: i for i, v in enumerate(views)}
     shapes = [_depth_shape(root, v) for v in views]
 
-    def load(i):
+    def load(i, colors=True):
         v = views[i]
         p = ws.depth_paths(root, v.index)
         try:
@@ -235,7 +256,8 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
         E, K, rng = mvsnet.read_cam(p["cam"])
         cam = camera_from_mvsnet(E, K, depth.shape[1], depth.shape[0], name=v.name, depth_range=rng)
         mask = read_mask(mask_files[v.name], v.camera, cam) if v.name in mask_files else None
-        return ViewMaps(depth, conf_map, cam, colors_of_view(v.image_path, v.camera, cam, p["color"]), mask)
+        color = colors_of_view(v.image_path, v.camera, cam, p["color"]) if colors else None
+        return ViewMaps(depth, conf_map, cam, color, mask)
 
     # the sources of pair.txt that `cider depth` would use (the same relative-score rule, up to
     # num_sources of them), among the views with depth maps
@@ -249,6 +271,9 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
                              max_reproj_error=settings["max_reproj_error"],
                              min_views=settings["min_views"], dedup=settings["dedup"],
                              max_normal_error=settings["max_normal_error"],
+                             free_space_margin=settings["free_space_margin"],
+                             free_space_views=settings["free_space_views"],
+                             load_depth=lambda i: load(i, colors=False),  # (the free-space check)
                              progress=lambda i: bar.update(1))
 
 

@@ -35,6 +35,21 @@ For every reference view ``r`` (in order) and every pixel with ``conf >= min_con
    and the consistent ``X_s``; its colour is the mean of those pixels' colours in their
    own images (rounded to uint8); its normal the normalised mean of their normals.
 
+5. With ``free_space_margin`` set (the ``default`` preset: 0.75 %, at least 2 views; off in
+   :func:`fuse_views` unless given), the **free-space check** runs on the fused cloud, against
+   *every* view with a depth map, not only the sources: a point is dropped when in at least
+   ``free_space_views`` views it projects onto a valid pixel (confident, inside the mask) and
+   lies in front of the depth of every valid pixel of the 3 x 3 window there,
+   ``z_v(X) < (1 - free_space_margin) min d_v``: those views see a surface *behind* the point
+   through the space it claims to fill, as in the visibility-based fusion of Merrell et al.
+   (ICCV 2007) and OpenMVS.  A point *behind* a view's surface (occluded there) is no evidence
+   against it.  What it drops are the halos along silhouettes (mixed foreground/background
+   pixels, consistent across neighbouring views, so the consistency check keeps them, but seen
+   through by views at wider angles) and floaters (docs/BENCHMARKS.md, "The free-space check":
+   DTU's silhouette consistency 94.7 -> 97.3 %, the temple 6 % fewer points and a higher
+   F-score).  The window's minimum makes a point at a view's depth edge, which the nearest
+   pixel may miss by one, no evidence; two views, so that one view's hole is not.
+
 Normals come from the depth maps: the cross product of the back-projected horizontal and
 vertical neighbours (central differences; one-sided where a neighbour is missing or is across a
 depth edge, i.e. differs by more than ``EDGE_REL_DEPTH`` relative depth), oriented toward the
@@ -68,6 +83,7 @@ THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, norma
 _BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
 _THREADED_BLOCKS = 4  # a reference's blocks are checked in threads when it has at least this many
 _THREADED_NORMALS = 32768  # normals of the views in threads when the views need this many on average
+_FREE_SPACE_CHUNK = 1 << 19  # points projected at once by the free-space check (temporaries of 4 MiB each)
 
 
 @dataclass
@@ -101,6 +117,7 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
                dedup: bool = True, max_normal_error: float | None = None,
+               free_space_margin: float | None = None, free_space_views: int = 2,
                progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse depth maps by geometric consistency (see the module docstring for the method), all
     views in memory: :func:`fuse_streamed` with every view resident.
@@ -119,13 +136,16 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 
     return fuse_streamed([np.shape(d) for d in depths], load, sources, n, min_confidence=min_confidence,
                          max_rel_depth_diff=max_rel_depth_diff, max_reproj_error=max_reproj_error,
-                         min_views=min_views, dedup=dedup, max_normal_error=max_normal_error, progress=progress)
+                         min_views=min_views, dedup=dedup, max_normal_error=max_normal_error,
+                         free_space_margin=free_space_margin, free_space_views=free_space_views, progress=progress)
 
 
 def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
                   sources: Sequence[Sequence[int]], resident: int, *, min_confidence: float = 0.8,
                   max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0, min_views: int = 3,
                   dedup: bool = True, max_normal_error: float | None = None,
+                  free_space_margin: float | None = None, free_space_views: int = 2,
+                  load_depth: Callable[[int], ViewMaps] | None = None,
                   progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse the views ``0 .. len(shapes) - 1`` (view ``i``: an HxW depth map of ``shapes[i]``,
     its maps read by ``load(i)``) with at most ``resident`` views in memory at a time (at least
@@ -142,17 +162,21 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     sources x candidates); its points' sums (position, normal, colour) are taken over the
     reference pixel first and then the consistent source pixels in the order of the sources,
     as the plain per-pair loop does (``tests/fuse/fuse_reference.py``).
-    ``max_normal_error``: degrees, or None (no normal check).  ``progress(i)`` is called after
-    reference view ``i``.
+    ``max_normal_error``: degrees, or None (no normal check).  ``free_space_margin`` (relative
+    depth, or None: no free-space check) and ``free_space_views``: the free-space check on the
+    cloud (module docstring, step 5), view by view after the references: a view still in memory
+    from its tables, the others read again by ``load_depth(i)`` (default ``load``; its colours
+    are not needed).  ``progress(i)`` is called after reference view ``i``.
 
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per view (``per_view``): ``candidates`` (confident
     pixels), ``already_fused`` (skipped by dedup), ``fused`` (points emitted with this view as
-    reference).
+    reference), and ``free_space_dropped`` (points the free-space check dropped; None when off).
     """
     n = len(shapes)
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
     min_cos_normal = _min_cos_normal(max_normal_error)
+    _check_free_space(free_space_margin, free_space_views)
     need = [[r] + [int(s) for s in sources[r]] for r in range(n)]
     capacity = min(n, max([resident] + [len(set(x)) for x in need]))
     V = _Views(shapes, capacity)
@@ -192,12 +216,19 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
                     progress(ref)
             r = end
 
+        dropped = None
+        if free_space_margin is not None:
+            dropped, reads = _free_space_check(V, pool, out, shapes, load if load_depth is None else load_depth,
+                                               min_confidence, free_space_margin, free_space_views)
+            loads += reads
+
     num_views = np.concatenate(out["count"]) if out["count"] else np.zeros(0, np.int32)
     ks, cnt = np.unique(num_views, return_counts=True)
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
         "per_view": per_view,
+        "free_space_dropped": dropped,
     }
     if not out["points"]:
         z = np.zeros((0, 3), np.float32)
@@ -320,6 +351,72 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
         ok = n[0, g_c] * n[0, g_s] + n[1, g_c] * n[1, g_s] + n[2, g_c] * n[2, g_s] >= min_cos_normal
         cand, g_s = cand[ok], g_s[ok]
     return cand, g_s
+
+
+# --- the free-space check: the fused cloud against every view -------------------------------
+
+def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[int], ViewMaps],
+                      min_confidence: float, margin: float, min_views: int) -> tuple[int, int]:
+    """Drops from ``out`` (in place) the points that lie in the free space of at least
+    ``min_views`` views (module docstring, step 5); returns how many it dropped and how many
+    views it read.  Each view's depth and validity from memory where it is still there, else
+    from ``load_depth``."""
+    if not out["points"]:
+        return 0, 0
+    X = np.concatenate(out["points"]).astype(np.float64).T  # (3, P)
+
+    def seen_through(i):  # the points lying in view i's free space (indices into the cloud)
+        if V.resident(i):
+            a, (h, w) = V.start(i), V.shape[i]
+            depth, valid, cam = V.depth[i], V.valid[a:a + h * w].reshape(h, w), V.camera[i]
+        else:
+            depth, valid, cam = _prepared(load_depth(i), shapes[i], i, min_confidence, colors=False)[:3]
+        return _in_free_space(X, depth, valid, cam, margin)
+
+    hits = list(pool.map(seen_through, range(len(shapes))))
+    counts = np.bincount(np.concatenate(hits), minlength=X.shape[1]) if hits else np.zeros(X.shape[1], np.int64)
+    keep = counts < min_views
+    start = 0
+    for j, c in enumerate(out["count"]):  # the per-reference pieces, filtered
+        k = keep[start:start + len(c)]
+        start += len(c)
+        for key in ("points", "colors", "normals", "count", "ref"):
+            out[key][j] = out[key][j][k]
+    return int(np.count_nonzero(~keep)), sum(not V.resident(i) for i in range(len(shapes)))
+
+
+def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Camera, margin: float) -> np.ndarray:
+    """The indices of the points ``X`` (3, P) that project onto a ``valid`` pixel of the view
+    and lie in front of every valid depth of its 3 x 3 window by more than ``margin`` of it."""
+    h, w = depth.shape
+    Pm = _projection(cam)
+    # the nearest surface of each pixel's 3 x 3 window (invalid pixels: none, +inf)
+    near = np.pad(np.where(valid, depth, np.float32(np.inf)).astype(np.float32), 1, constant_values=np.inf)
+    wmin = near[1:h + 1, 1:w + 1].copy()
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            np.minimum(wmin, near[dr:dr + h, dc:dc + w], out=wmin)
+    valid, wmin = valid.ravel(), wmin.ravel()
+    found = []
+    for a in range(0, X.shape[1], _FREE_SPACE_CHUNK):  # a chunk of points at a time: bounded temporaries
+        x, y, z = X[:, a:a + _FREE_SPACE_CHUNK]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zs = Pm[2, 0] * x + Pm[2, 1] * y + Pm[2, 2] * z + Pm[2, 3]
+            izs = 1.0 / zs
+            us = np.floor((Pm[0, 0] * x + Pm[0, 1] * y + Pm[0, 2] * z + Pm[0, 3]) * izs)
+            vs = np.floor((Pm[1, 0] * x + Pm[1, 1] * y + Pm[1, 2] * z + Pm[1, 3]) * izs)
+            idx = np.flatnonzero((zs > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h))
+        f = vs[idx].astype(np.int64) * w + us[idx].astype(np.int64)
+        hit = valid[f] & (zs[idx] < wmin[f].astype(np.float64) * (1.0 - margin))
+        found.append(a + idx[hit])
+    return np.concatenate(found) if found else np.zeros(0, np.int64)
+
+
+def _check_free_space(margin: float | None, views: int) -> None:
+    if margin is not None and not 0 < float(margin) < 1:
+        raise ValueError(f"free_space_margin must be a relative depth in (0, 1), got {margin}")
+    if int(views) < 1:
+        raise ValueError(f"free_space_views must be >= 1, got {views}")
 
 
 # --- the per-pixel tables the rule reads -----------------------------------------------------
@@ -458,14 +555,15 @@ class _SourceGeometry:
         self.W, self.H, self.offset = self.W1[:, None], self.H1[:, None], self.offset1[:, None]
 
 
-def _prepared(m: ViewMaps, shape: tuple[int, int], i: int, min_confidence: float) -> tuple:
-    """(depth float32, valid, camera, colours or None) of a loaded view, its shapes checked."""
+def _prepared(m: ViewMaps, shape: tuple[int, int], i: int, min_confidence: float, colors: bool = True) -> tuple:
+    """(depth float32, valid, camera, colours or None) of a loaded view, its shapes checked
+    (``colors=False``: the colours are left out, None)."""
     depth = np.ascontiguousarray(m.depth, dtype=np.float32)
     if depth.shape != tuple(shape) or (m.camera.height, m.camera.width) != depth.shape:
         raise ValueError(f"fuse_views: depth map {i} is {depth.shape[::-1]} (WxH) but its camera "
                          f"is {m.camera.width}x{m.camera.height} (expected {tuple(shape)[::-1]}); "
                          "pass cameras at the depth resolution")
-    color = m.color.result() if isinstance(m.color, Future) else m.color
+    color = None if not colors else m.color.result() if isinstance(m.color, Future) else m.color
     if color is not None:
         color = np.asarray(color)
         if color.shape != depth.shape + (3,):

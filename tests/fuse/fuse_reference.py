@@ -42,6 +42,7 @@ def fuse_views_plain(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] |
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
                dedup: bool = True, max_normal_error: float | None = None,
+               free_space_margin: float | None = None, free_space_views: int = 2,
                progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse depth maps by geometric consistency (see the module docstring for the method).
 
@@ -136,12 +137,36 @@ def fuse_views_plain(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] |
         if progress is not None:
             progress(r)
 
+    dropped = None
+    if free_space_margin is not None:
+        # the free-space check: per view, per point, the 3 x 3 window of the pixel it falls in
+        pts = np.concatenate(out_pts).astype(np.float64) if out_pts else np.zeros((0, 3))
+        seen_through = np.zeros(len(pts), np.int64)
+        for i in range(n):
+            H, W = depths[i].shape
+            uv, z = cameras[i].project(pts)
+            for p in range(len(pts)):
+                if not (z[p] > 0 and 0 <= uv[p, 0] < W and 0 <= uv[p, 1] < H):
+                    continue
+                col, row = int(np.floor(uv[p, 0])), int(np.floor(uv[p, 1]))
+                if not valid[i][row, col]:
+                    continue
+                window = [depths[i][rr, cc] for rr in range(row - 1, row + 2) for cc in range(col - 1, col + 2)
+                          if 0 <= rr < H and 0 <= cc < W and valid[i][rr, cc]]
+                seen_through[p] += z[p] < (1 - free_space_margin) * float(min(window))
+        keep = seen_through < free_space_views
+        dropped = int(np.count_nonzero(~keep))
+        pieces = np.cumsum([0] + [len(c) for c in out_cnt])
+        for lst in (out_pts, out_col, out_nrm, out_cnt, out_ref):
+            lst[:] = [a[keep[pieces[j]:pieces[j + 1]]] for j, a in enumerate(lst)]
+
     num_views = np.concatenate(out_cnt) if out_cnt else np.zeros(0, np.int32)
     ks, cnt = np.unique(num_views, return_counts=True)
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
         "per_view": per_view,
+        "free_space_dropped": dropped,
     }
     if n == 0:
         z = np.zeros((0, 3), np.float32)

@@ -71,3 +71,20 @@ def plane_depth(cam, z=5.0):
 
 def radial_error(points):
     return np.abs(np.linalg.norm(points, axis=1) - RADIUS) / RADIUS
+
+
+def floater_scene(seen_by=(0, 1, 2), xs=(0.0, 0.2, 0.4, 0.6, 0.8), z_plane=5.0, z_square=4.0, half=0.5):
+    """Cameras of :func:`plane_cameras` at ``xs`` over the plane z = ``z_plane``, and a square
+    (|x|, |y| <= ``half``) at z = ``z_square`` in the depth maps of the views ``seen_by`` only: the
+    other views see the plane through it.  Returns cameras and depth maps."""
+    cams = plane_cameras(list(xs))
+    depths = []
+    for i, cam in enumerate(cams):
+        d = plane_depth(cam, z_plane)
+        if i in seen_by:
+            uv = cam.pixel_grid()
+            x = cam.center[0] + z_square * (uv[..., 0] - cam.K[0, 2]) / cam.K[0, 0]
+            y = cam.center[1] + z_square * (uv[..., 1] - cam.K[1, 2]) / cam.K[1, 1]
+            d[(np.abs(x) <= half) & (np.abs(y) <= half)] = z_square
+        depths.append(d)
+    return cams, depths

@@ -10,8 +10,8 @@ from cider_pipeline.fuse import fuse_views
 from cider_pipeline.geometry import Camera
 
 from fuse_reference import fuse_views_plain
-from fuse_scenes import (plane_cameras, plane_depth, radial_error, ring_cameras, sphere_hits, sphere_scene,
-                         uneven_sphere_scene)
+from fuse_scenes import (floater_scene, plane_cameras, plane_depth, radial_error, ring_cameras, sphere_hits,
+                         sphere_scene, uneven_sphere_scene)
 
 
 # --- sphere --------------------------------------------------------------------------------
@@ -85,7 +85,8 @@ def test_batched_fusion_equals_the_plain_loop(dedup):
     per-(reference, source) loop (tests/fuse/fuse_reference.py) gives the same cloud: with
     colours, masks, a noisy view, an unconfident region, uneven source lists."""
     cams, depths, confs, colors, masks, sources = uneven_sphere_scene()
-    for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}, {"max_normal_error": 10.0}):
+    for kw in ({}, {"min_views": 2}, {"min_views": 1, "max_reproj_error": 0.7}, {"max_normal_error": 10.0},
+               {"free_space_margin": 0.001, "free_space_views": 1}):  # (drops a few of the noisy view's)
         a = fuse_views_plain(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
         b = fuse_views(depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
         assert a.stats["num_points"] > (500 if "max_normal_error" in kw else 1000)
@@ -186,6 +187,64 @@ def test_normal_check():
         fuse_views(depths, None, cams, None, sources, max_normal_error=-1.0, **kw)
     # 180 deg or more is no check
     assert fuse_views(depths, None, cams, None, sources, max_normal_error=180.0, **kw).stats == none.stats
+
+
+def test_free_space_check_drops_a_floater_and_keeps_the_plane():
+    """A square at z = 4 in the depth maps of views 0-2 only, over the plane z = 5 that views 3
+    and 4 see through it: the consistency check fuses the square from view 0 (views 1 and 2
+    agree); the free-space check drops exactly those points, since views 3 and 4 (not sources
+    of view 0) see the plane behind them; every plane point stays.  The plain loop agrees."""
+    cams, depths = floater_scene()
+    sources = [[1, 2], [], [], [], []]
+    kw = dict(min_views=3, dedup=False)
+    off = fuse_views(depths, None, cams, None, sources, **kw)
+    on = fuse_views(depths, None, cams, None, sources, free_space_margin=0.0075, **kw)
+    square = np.abs(off.points[:, 2] - 4.0) < 1e-3
+    assert square.sum() > 100 and np.all(np.abs(off.points[~square, 2] - 5.0) < 1e-3)
+    assert off.stats["free_space_dropped"] is None
+    assert on.stats["free_space_dropped"] == square.sum()
+    assert on.points.tobytes() == off.points[~square].tobytes()
+    assert np.array_equal(on.ref_views, off.ref_views[~square]) and np.array_equal(on.colors, off.colors[~square])
+    assert_same_fusion(on, fuse_views_plain(depths, None, cams, None, sources, free_space_margin=0.0075, **kw))
+    # one view seeing through is not enough with two required, and is with one
+    cams, depths = floater_scene(seen_by=(0, 1, 2, 3))
+    assert fuse_views(depths, None, cams, None, sources, free_space_margin=0.0075, **kw).stats["free_space_dropped"] == 0
+    one = fuse_views(depths, None, cams, None, sources, free_space_margin=0.0075, free_space_views=1, **kw)
+    assert one.stats["free_space_dropped"] == square.sum()
+    # a margin larger than the gap (20 % of the plane's depth) is no evidence
+    cams, depths = floater_scene()
+    assert fuse_views(depths, None, cams, None, sources, free_space_margin=0.25, **kw).stats["free_space_dropped"] == 0
+
+
+def test_free_space_check_needs_confident_evidence_in_front_not_behind():
+    """Views that see through the square but are not confident there give no evidence; a
+    view whose surface lies *in front of* a point (an occluder) is no evidence against it."""
+    cams, depths = floater_scene()
+    sources = [[1, 2], [], [], [], []]
+    kw = dict(min_views=3, dedup=False, free_space_margin=0.0075)
+    confs = [np.ones(d.shape, np.float32) for d in depths]
+    for i in (3, 4):  # unconfident where they see the plane behind the square
+        seen = floater_scene(seen_by=(i,))[1][i] < 4.5
+        confs[i][seen] = 0.5
+    assert fuse_views(depths, confs, cams, None, sources, **kw).stats["free_space_dropped"] == 0
+    # an occluder at z = 3 in views 3 and 4 only, in front of the whole plane: the plane's points
+    # lie behind their surfaces, so nothing is dropped (the square's included: behind too)
+    occluded = [d if i < 3 else np.full(d.shape, 3.0, np.float32) for i, d in enumerate(depths)]
+    res = fuse_views(occluded, None, cams, None, sources, **kw)
+    assert res.stats["free_space_dropped"] == 0 and res.stats["num_points"] > 600
+
+
+def test_free_space_check_keeps_a_clean_surface():
+    """The sphere seen by 8 views: no point lies in front of any view's surface (the window's
+    minimum covers the silhouettes, where the nearest pixel may miss the sphere), so the
+    free-space check drops nothing, and bad settings are refused."""
+    cams, depths, confs, sources = sphere_scene()
+    off = fuse_views(depths, confs, cams, None, sources)
+    on = fuse_views(depths, confs, cams, None, sources, free_space_margin=0.0075, free_space_views=1)
+    assert on.stats["free_space_dropped"] == 0 and on.points.tobytes() == off.points.tobytes()
+    for bad in ({"free_space_margin": 0.0}, {"free_space_margin": 1.5}, {"free_space_margin": 0.01, "free_space_views": 0}):
+        with pytest.raises(ValueError, match="free_space"):
+            fuse_views(depths, confs, cams, None, sources, **bad)
 
 
 @pytest.mark.parametrize("low_in", ["all", "sources"])

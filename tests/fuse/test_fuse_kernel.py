@@ -100,7 +100,8 @@ def assert_identical(a, b):
 def test_fusion_with_the_kernel_is_numpys_bit_for_bit(monkeypatch, dedup):
     cams, depths, confs, colors, masks, sources = uneven_sphere_scene()
     for kw in ({}, {"min_views": 2}, {"max_reproj_error": 0.7}, {"max_normal_error": 10.0},
-               {"max_normal_error": 25.0, "max_rel_depth_diff": 0.002}):
+               {"max_normal_error": 25.0, "max_rel_depth_diff": 0.002},
+               {"free_space_margin": 0.001, "free_space_views": 1}):
         a, b = fuse_both(monkeypatch, depths, confs, cams, colors, sources, masks=masks, dedup=dedup, **kw)
         assert a.stats["num_points"] > 300
         assert_identical(a, b)

@@ -13,7 +13,7 @@ from cider_pipeline.io.pfm import read_pfm, write_pfm
 from cider_pipeline.io.ply import read_ply
 from cider_pipeline.utils import CiderError
 
-from fuse_scenes import radial_error, ring_cameras, sphere_hits
+from fuse_scenes import floater_scene, radial_error, ring_cameras, sphere_hits
 
 
 def make_workspace(root, n=8, W=64, H=48):
@@ -140,6 +140,46 @@ def test_presets_and_unknown_preset(tmp_path):
     assert not fuse.main(root, max_normal_error=45, progress=False)["skipped"]
     with pytest.raises(CiderError, match="max_normal_error"):
         fuse.main(root, max_normal_error=-3, progress=False)
+
+
+def make_floater_workspace(root):
+    """A workspace of :func:`~fuse_scenes.floater_scene`'s five views: a square at z = 4 that
+    views 3 and 4 see through to the plane z = 5."""
+    cams, depths = floater_scene()
+    (root / "images").mkdir(parents=True)
+    for i, (cam, depth) in enumerate(zip(cams, depths)):
+        write_image(root / "images" / f"{i:08d}.png", np.full((cam.height, cam.width, 3), 100, np.uint8))
+        mvsnet.write_cam(root / "cams" / mvsnet.cam_filename(i), cam.extrinsic, cam.K, 3.0, 6.0)
+        p = ws.depth_paths(root, i)
+        write_pfm(p["depth"], depth)
+        write_pfm(p["conf"], np.ones_like(depth))
+        mvsnet.write_cam(p["cam"], cam.extrinsic, cam.K, 3.0, 6.0)
+    mvsnet.write_pair(root / "pair.txt", [[(j, 1.0) for j in range(5) if j != i] for i in range(5)])
+
+
+def test_free_space_check_in_the_presets(tmp_path):
+    """The default preset drops the square that views see through; 'paper' (the MVSNet rules
+    alone) and a margin of 0 keep it; a changed margin refuses the old result; a bad one is a
+    one-line error."""
+    assert fuse.confs["default"]["free_space_margin"] == 0.0075 and fuse.confs["default"]["free_space_views"] == 2
+    assert fuse.confs["paper"]["free_space_margin"] is None
+    root = tmp_path / "ws"
+    make_floater_workspace(root)
+    default = fuse.main(root, progress=False)
+    z = read_ply(root / "fused.ply")[0][:, 2]
+    assert default["free_space_dropped"] > 100 and len(z) > 300 and np.all(np.abs(z - 5.0) < 1e-3)
+    paper = fuse.main(root, "paper", progress=False, output=root / "paper.ply")
+    z_paper = read_ply(root / "paper.ply")[0][:, 2]
+    assert paper["free_space_dropped"] is None
+    assert paper["num_points"] == default["num_points"] + default["free_space_dropped"]
+    assert np.sum(np.abs(z_paper - 4.0) < 1e-3) == default["free_space_dropped"]
+    off = fuse.main(root, free_space_margin=0, progress=False, output=root / "off.ply")
+    assert off["settings"]["free_space_margin"] is None and off["num_points"] == paper["num_points"]
+    assert fuse.main(root, free_space_margin=0, progress=False, output=root / "off.ply")["skipped"]
+    assert not fuse.main(root, free_space_margin=0.3, progress=False, output=root / "off.ply")["skipped"]
+    for bad in ({"free_space_margin": -0.1}, {"free_space_margin": 1.0}, {"free_space_views": 0}):
+        with pytest.raises(CiderError, match="free_space"):
+            fuse.main(root, progress=False, **bad)
 
 
 def test_main_with_object_masks(tmp_path, caplog):

@@ -28,7 +28,8 @@ def ring_scene(n=12):
     return cams, depths, confs, colors, masks, sources
 
 
-@pytest.mark.parametrize("kw", [{"dedup": True}, {"dedup": False}, {"max_normal_error": 10.0}, {"min_views": 2}])
+@pytest.mark.parametrize("kw", [{"dedup": True}, {"dedup": False}, {"max_normal_error": 10.0}, {"min_views": 2},
+                                {"free_space_margin": 0.001, "free_space_views": 1}])
 def test_views_dropped_and_read_again_give_the_same_cloud(kw):
     cams, depths, confs, colors, masks, sources = ring_scene()
     whole = fuse_views(depths, confs, cams, colors, sources, masks=masks, **kw)

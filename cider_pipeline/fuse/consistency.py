@@ -364,16 +364,30 @@ def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[
     if not out["points"]:
         return 0, 0
     X = np.concatenate(out["points"]).astype(np.float64).T  # (3, P)
+    # each reference's points are one piece; a piece whose bounding box lies wholly outside a
+    # view's image is not projected into it (none of its points could fall on a pixel)
+    sizes = [len(p) for p in out["points"]]
+    starts = np.cumsum([0] + sizes)
+    corners = np.stack([np.stack(np.meshgrid(*zip(p.min(0), p.max(0)), indexing="ij"), -1).reshape(8, 3)
+                        if len(p) else np.zeros((8, 3)) for p in out["points"]]).astype(np.float64)  # (pieces, 8, 3)
+    nonempty = np.array(sizes) > 0
 
-    def seen_through(i):  # the points lying in view i's free space (indices into the cloud)
+    def seen_through(i):  # the points lying in view i's free space (indices into the cloud), and whether it was read
+        pieces = np.flatnonzero(nonempty & _may_fall_inside(corners, shapes[i], _projection(V.cameras[i])))
+        if not len(pieces):
+            return np.zeros(0, np.int64), False
         if V.resident(i):
             a, (h, w) = V.start(i), V.shape[i]
             depth, valid, cam = V.depth[i], V.valid[a:a + h * w].reshape(h, w), V.camera[i]
         else:
             depth, valid, cam = _prepared(load_depth(i), shapes[i], i, min_confidence, colors=False)[:3]
-        return _in_free_space(X, depth, valid, cam, margin)
+        if len(pieces) == int(np.count_nonzero(nonempty)):
+            return _in_free_space(X, depth, valid, cam, margin), not V.resident(i)
+        idx = np.concatenate([np.arange(starts[j], starts[j + 1]) for j in pieces])
+        return idx[_in_free_space(X[:, idx], depth, valid, cam, margin)], not V.resident(i)
 
-    hits = list(pool.map(seen_through, range(len(shapes))))
+    found = list(pool.map(seen_through, range(len(shapes))))
+    hits = [h for h, _ in found]
     counts = np.bincount(np.concatenate(hits), minlength=X.shape[1]) if hits else np.zeros(X.shape[1], np.int64)
     keep = counts < min_views
     start = 0
@@ -382,7 +396,23 @@ def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[
         start += len(c)
         for key in ("points", "colors", "normals", "count", "ref"):
             out[key][j] = out[key][j][k]
-    return int(np.count_nonzero(~keep)), sum(not V.resident(i) for i in range(len(shapes)))
+    return int(np.count_nonzero(~keep)), sum(read for _, read in found)
+
+
+def _may_fall_inside(corners: np.ndarray, shape: tuple[int, int], P: np.ndarray) -> np.ndarray:
+    """Per box (its 8 ``corners``, (boxes, 8, 3)): False where the box surely projects outside
+    the image of ``shape`` through the projection ``P`` (3x4): every corner in front of the camera
+    and all of them beyond one side of the image (the projection of a box is the hull of its
+    corners' there)."""
+    h, w = shape
+    x, y, z = corners[..., 0], corners[..., 1], corners[..., 2]
+    zs = P[2, 0] * x + P[2, 1] * y + P[2, 2] * z + P[2, 3]
+    front = np.all(zs > 0, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        us = (P[0, 0] * x + P[0, 1] * y + P[0, 2] * z + P[0, 3]) / zs
+        vs = (P[1, 0] * x + P[1, 1] * y + P[1, 2] * z + P[1, 3]) / zs
+    beyond = np.all(us < 0, 1) | np.all(us >= w, 1) | np.all(vs < 0, 1) | np.all(vs >= h, 1)
+    return ~(front & beyond)
 
 
 def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Camera, margin: float) -> np.ndarray:
@@ -448,6 +478,7 @@ class _Views:
         self.free = list(range(capacity - 1, -1, -1))
         self.depth: dict[int, np.ndarray] = {}
         self.camera: dict[int, Camera] = {}
+        self.cameras: dict[int, Camera] = {}  # every view's camera once it was read (kept when it is dropped)
         self.proj: dict[int, np.ndarray] = {}
         self._used_of_dropped: dict[int, np.ndarray] = {}  # view -> its used flags, bit-packed
 
@@ -485,6 +516,7 @@ class _Views:
         size = depth.size
         self.offset[i] = a
         self.depth[i], self.camera[i], self.proj[i] = depth, cam, _projection(cam)
+        self.cameras[i] = cam
         self.valid[a:a + size] = valid.ravel()
         if i in self._used_of_dropped:
             self.used[a:a + size] = np.unpackbits(self._used_of_dropped.pop(i), count=size).astype(bool)

@@ -216,6 +216,31 @@ def test_free_space_check_drops_a_floater_and_keeps_the_plane():
     assert fuse_views(depths, None, cams, None, sources, free_space_margin=0.25, **kw).stats["free_space_dropped"] == 0
 
 
+def test_free_space_check_skips_views_that_cannot_see_a_reference(monkeypatch):
+    """Two groups of views 8 m apart: a reference's points are not projected into the views of
+    the other group (their bounding box falls outside those images), with the same result as
+    the plain loop, which projects every point into every view."""
+    from cider_pipeline.fuse import consistency
+
+    cams, depths = floater_scene(xs=(0.0, 0.2, 0.4, 0.6, 0.8, 8.0, 8.2, 8.4))
+    sources = [[1, 2], [], [], [], [], [6, 7], [], []]
+    kw = dict(min_views=3, dedup=False, free_space_margin=0.0075)
+    projected = []
+    real = consistency._in_free_space
+    monkeypatch.setattr(consistency, "_in_free_space", lambda X, *a: projected.append(X.shape[1]) or real(X, *a))
+    res = fuse_views(depths, None, cams, None, sources, **kw)
+    total = res.stats["num_points"] + res.stats["free_space_dropped"]
+    assert res.stats["free_space_dropped"] > 100 and np.sum(res.ref_views == 5) > 300
+    assert len(projected) == 8 and max(projected) < total  # no view sees both groups
+    assert_same_fusion(res, fuse_views_plain(depths, None, cams, None, sources, **kw))
+    # the test itself: a box wholly right of the image, one straddling it, one behind the camera
+    P = consistency._projection(cams[0])
+    box = lambda lo, hi: np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(1, 8, 3)  # noqa: E731
+    assert not consistency._may_fall_inside(box((3.0, 0, 4), (4.0, 1, 6)), (30, 40), P)[0]
+    assert consistency._may_fall_inside(box((1.0, 0, 4), (3.0, 1, 6)), (30, 40), P)[0]
+    assert consistency._may_fall_inside(box((3.0, 0, -6), (4.0, 1, -4)), (30, 40), P)[0]
+
+
 def test_free_space_check_needs_confident_evidence_in_front_not_behind():
     """Views that see through the square but are not confident there give no evidence; a
     view whose surface lies *in front of* a point (an occluder) is no evidence against it."""

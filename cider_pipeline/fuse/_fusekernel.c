@@ -13,6 +13,7 @@
  *   cider_collect           a reference's counts, kept points and contributions in consistency.fuse_views
  *   cider_point_sums        the per-point sums at the end of consistency.fuse_views
  *   cider_finish            the points, normals and colours from those sums
+ *   cider_free_space        the points a view sees through, in consistency._in_free_space
  *
  * The table (consistency._Views): XN is (total, 6) float64, a pixel's world point x, y, z and world
  * normal nx, ny, nz side by side, so that a gathered pixel is one cache line (the check alone
@@ -301,9 +302,32 @@ CIDER_EXPORT void cider_finish(const double *sums, const int32_t *counts, int64_
     }
 }
 
+/* The free-space check of one view (consistency._in_free_space): of the n points X (n x 3, row-major),
+ * those that project (P: the view's 3x4 [K R | K t], row-major) onto a pixel of the w x h image
+ * whose `limit` (the depth a point must be below to be seen through; 0 where the pixel is not
+ * valid) they are below.  Their indices, ascending, into out (room for n); returns how many. */
+CIDER_EXPORT int64_t cider_free_space(const double *X, int64_t n, const double *P, const double *limit,
+                                      int64_t w, int64_t h, int64_t *out)
+{
+    const double W = (double)w, H = (double)h;
+    int64_t k = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const double x = X[3 * i], y = X[3 * i + 1], z = X[3 * i + 2];
+        const double zs = P[8] * x + P[9] * y + P[10] * z + P[11], izs = 1.0 / zs;
+        const double us = floor((P[0] * x + P[1] * y + P[2] * z + P[3]) * izs);
+        const double vs = floor((P[4] * x + P[5] * y + P[6] * z + P[7]) * izs);
+        if (!((zs > 0) & (us >= 0) & (us < W) & (vs >= 0) & (vs < H)))
+            continue;
+        const int64_t f = (int64_t)vs * w + (int64_t)us;
+        out[k] = i;
+        k += zs < limit[f];
+    }
+    return k;
+}
+
 /* The interface's version: kernel.py refuses a build of another version (a stale build
  * beside a changed source); raise it with any change of the functions' arguments or results. */
-CIDER_EXPORT int cider_fusekernel_version(void) { return 2; }
+CIDER_EXPORT int cider_fusekernel_version(void) { return 3; }
 
 /* Never imported as a module (ctypes loads it); the symbol only lets setuptools link it. */
 CIDER_EXPORT void *PyInit__fusekernel(void) { return 0; }

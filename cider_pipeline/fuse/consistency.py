@@ -61,8 +61,9 @@ emitted n times.  Used pixels remain valid *evidence* for later references.  The
 on the order of the views and is deterministic.
 
 The per-pixel work (back-projection, normals, the consistency check, each reference's
-bookkeeping, the points' sums) runs in a small compiled kernel where the install built it
-(:mod:`cider_pipeline.fuse.kernel`; its timings in docs/BENCHMARKS.md), in numpy otherwise:
+bookkeeping, the points' sums, the free-space check's projections) runs in a small compiled
+kernel where the install built it (:mod:`cider_pipeline.fuse.kernel`; its timings in
+docs/BENCHMARKS.md), in numpy otherwise:
 the same bytes either way.
 """
 from __future__ import annotations
@@ -363,7 +364,8 @@ def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[
     from ``load_depth``."""
     if not out["points"]:
         return 0, 0
-    X = np.concatenate(out["points"]).astype(np.float64).T  # (3, P)
+    XP = np.concatenate(out["points"]).astype(np.float64)  # (P, 3): the kernel's layout
+    X = XP.T  # (3, P): numpy's
     # each reference's points are one piece; a piece whose bounding box lies wholly outside a
     # view's image is not projected into it (none of its points could fall on a pixel)
     sizes = [len(p) for p in out["points"]]
@@ -382,9 +384,10 @@ def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[
         else:
             depth, valid, cam = _prepared(load_depth(i), shapes[i], i, min_confidence, colors=False)[:3]
         if len(pieces) == int(np.count_nonzero(nonempty)):
-            return _in_free_space(X, depth, valid, cam, margin), not V.resident(i)
+            return _in_free_space(X, depth, valid, cam, margin, V.kernel, XP), not V.resident(i)
         idx = np.concatenate([np.arange(starts[j], starts[j + 1]) for j in pieces])
-        return idx[_in_free_space(X[:, idx], depth, valid, cam, margin)], not V.resident(i)
+        return idx[_in_free_space(X[:, idx], depth, valid, cam, margin, V.kernel,
+                                  None if V.kernel is None else XP[idx])], not V.resident(i)
 
     found = list(pool.map(seen_through, range(len(shapes))))
     hits = [h for h, _ in found]
@@ -415,9 +418,11 @@ def _may_fall_inside(corners: np.ndarray, shape: tuple[int, int], P: np.ndarray)
     return ~(front & beyond)
 
 
-def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Camera, margin: float) -> np.ndarray:
+def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Camera, margin: float,
+                   kern=None, XP: np.ndarray | None = None) -> np.ndarray:
     """The indices of the points ``X`` (3, P) that project onto a ``valid`` pixel of the view
-    and lie in front of every valid depth of its 3 x 3 window by more than ``margin`` of it."""
+    and lie in front of every valid depth of its 3 x 3 window by more than ``margin`` of it.
+    With the compiled kernel ``kern`` the same from ``XP``, the same points as C-contiguous (P, 3)."""
     h, w = depth.shape
     Pm = _projection(cam)
     # the nearest surface of each pixel's 3 x 3 window (invalid pixels: none, +inf)
@@ -426,7 +431,10 @@ def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Cam
     for dr in (0, 1, 2):
         for dc in (0, 1, 2):
             np.minimum(wmin, near[dr:dr + h, dc:dc + w], out=wmin)
-    valid, wmin = valid.ravel(), wmin.ravel()
+    # what a point's depth must be below to be seen through: 0 (never) where the pixel is not valid
+    limit = np.where(valid, wmin.astype(np.float64) * (1.0 - margin), 0.0).ravel()
+    if kern is not None:
+        return kern.free_space(XP, Pm, limit, w, h)
     found = []
     for a in range(0, X.shape[1], _FREE_SPACE_CHUNK):  # a chunk of points at a time: bounded temporaries
         x, y, z = X[:, a:a + _FREE_SPACE_CHUNK]
@@ -437,7 +445,7 @@ def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Cam
             vs = np.floor((Pm[1, 0] * x + Pm[1, 1] * y + Pm[1, 2] * z + Pm[1, 3]) * izs)
             idx = np.flatnonzero((zs > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h))
         f = vs[idx].astype(np.int64) * w + us[idx].astype(np.int64)
-        hit = valid[f] & (zs[idx] < wmin[f].astype(np.float64) * (1.0 - margin))
+        hit = zs[idx] < limit[f]
         found.append(a + idx[hit])
     return np.concatenate(found) if found else np.zeros(0, np.int64)
 

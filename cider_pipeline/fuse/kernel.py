@@ -19,7 +19,7 @@ import numpy as np
 from .. import ckernel
 
 _P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-VERSION = 2  # cider_fusekernel_version() of the source beside this file
+VERSION = 3  # cider_fusekernel_version() of the source beside this file
 ENV = "CIDER_FUSION_KERNEL"
 
 
@@ -52,6 +52,9 @@ class Kernel:
         self._finish = lib.cider_finish
         self._finish.argtypes = [_P, _P, _I, _P, _P, _P]
         self._finish.restype = None
+        self._free_space = lib.cider_free_space
+        self._free_space.argtypes = [_P, _I, _P, _P, _I, _I, _P]
+        self._free_space.restype = _I
 
     def backproject(self, depth: np.ndarray, valid: np.ndarray, Ki: np.ndarray, R: np.ndarray,
                     t: np.ndarray, XN: np.ndarray, a: int) -> None:
@@ -115,6 +118,16 @@ class Kernel:
                           int(min_views), int(pt_base), int(bool(dedup)), _ptr(used, np.bool_), rank.ctypes.data,
                           counts.ctypes.data, pix.ctypes.data, pt.ctypes.data, ctypes.byref(nk))
         return counts[:nk.value].copy(), pix[:j].copy(), pt[:j].copy()
+
+    def free_space(self, X: np.ndarray, P: np.ndarray, limit: np.ndarray, w: int, h: int) -> np.ndarray:
+        """``consistency._in_free_space`` (see there): the indices (int64, ascending) of the points
+        ``X`` ((n, 3) float64) that project through ``P`` (3x4) onto a pixel of the ``w`` x ``h``
+        image whose ``limit`` (flat float64; 0 = not valid) they are below."""
+        P = np.ascontiguousarray(P, np.float64)
+        out = np.empty(max(len(X), 1), np.int64)
+        k = self._free_space(_ptr(X, np.float64), len(X), _ptr(P, np.float64), _ptr(limit, np.float64),
+                             int(w), int(h), out.ctypes.data)
+        return out[:k].copy()
 
     def finish(self, sums: np.ndarray, counts: np.ndarray):
         """Points (float32), normals (float32) and colours (uint8), each (P, 3), from the

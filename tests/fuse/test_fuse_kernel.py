@@ -138,3 +138,19 @@ def test_consistent_pairs_equal_numpys():
     V.kernel = None  # the numpy path, on the same tables
     cand_np, g_np = consistency._consistent_pairs(*args)
     assert len(cand) > 1000 and np.array_equal(cand, cand_np) and np.array_equal(g_s, g_np)
+
+
+@needs_kernel
+def test_free_space_equals_numpys():
+    """The points a view sees through, on random points around a bumpy depth map: some behind it,
+    some in front, some outside the image or behind the camera, and invalid pixels."""
+    rng = np.random.default_rng(11)
+    depth = bumpy_depth(rng)
+    h, w = depth.shape
+    K = np.array([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]])
+    cam = Camera(K, np.eye(3), np.zeros(3), w, h)
+    valid = (rng.random(depth.shape) > 0.2) & np.isfinite(depth) & (depth > 0)
+    XP = np.concatenate([rng.uniform(-3, 3, (20000, 2)), rng.uniform(-1, 6, (20000, 1))], 1)
+    hits_np = consistency._in_free_space(XP.T, depth, valid, cam, 0.01)
+    hits_c = consistency._in_free_space(XP.T, depth, valid, cam, 0.01, KERNEL, np.ascontiguousarray(XP))
+    assert 500 < len(hits_np) < 15000 and np.array_equal(hits_np, hits_c)

@@ -115,8 +115,9 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     mask are fused whole, with a warning.
 
     Returns a summary: ``output``, ``num_points``, ``free_space_dropped`` (points the free-space
-    check dropped; None when off), ``views_histogram`` ``{k: points from k views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
-    ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept).
+    check dropped; None when off), ``views_histogram`` ``{k: points from k views}``,
+    ``num_views`` (views fused), ``skipped_views`` (names of views without depth), ``time_s``,
+    ``settings`` and ``skipped`` (True when an up-to-date result was kept).
     """
     t0 = time.time()
     root = Path(workspace_dir)

@@ -15,7 +15,10 @@ The stage (:func:`main`, ``cider fuse``), step by step:
    into tiles fused one by one or as cluster tasks (:mod:`cider_pipeline.fuse.tiles`: the same
    PLY bytes), each tile's points kept in ``records/fuse-tiles/`` until all are done
    (:mod:`cider_pipeline.fuse.parts`; an interrupted run resumes with the tiles not done);
-4. the PLY and the record are written.
+4. the free-space check (the ``default`` preset) drops the fused points that lie in front of the
+   surface of at least two views (:mod:`~cider_pipeline.fuse.consistency`, step 5), every view
+   read once more where it is no longer in memory (in tiles: on the merged points, chunk by chunk);
+5. the PLY and the record are written.
 
 Where things are:
 
@@ -47,7 +50,7 @@ from ..utils import CiderError, file_fingerprint
 from ..views import MIN_RELATIVE_SCORE, check_min_relative_score, select_sources
 from . import parts as tile_parts
 from . import tiles as tiling
-from .consistency import FusionResult, fuse_streamed, fuse_views
+from .consistency import FusionResult, free_space_keep, fuse_streamed, fuse_views
 
 __all__ = ["FusionResult", "confs", "fuse_views", "main"]
 
@@ -65,17 +68,24 @@ _PAPER = {
     "max_normal_error": None,
 }
 
+#: MVSNet's rules plus the free-space check (:mod:`~cider_pipeline.fuse.consistency`, step 5):
+#: a fused point in front of the surface of 2 views by more than 0.75 % is dropped (silhouette
+#: halos; docs/BENCHMARKS.md, "The free-space check")
+_DEFAULT = {**_PAPER, "free_space_margin": 0.0075, "free_space_views": 2}
+
 confs = {
-    "default": dict(_PAPER),
+    "default": dict(_DEFAULT),
+    # The MVSNet paper's rules alone (no free-space check): more points, halos along silhouettes.
+    "paper": {**_PAPER, "free_space_margin": None, "free_space_views": 2},
     # The default rules plus COLMAP's normal check: a source pixel counts only where its normal
     # is within 10 deg of the reference pixel's.  Drops points whose depth agrees but whose
     # surface does not (noise on weak texture, silhouette halos): a higher F-score on every
     # benchmark set (docs/BENCHMARKS.md, "The normal check").
-    "normals": {**_PAPER, "max_normal_error": 10.0},
+    "normals": {**_DEFAULT, "max_normal_error": 10.0},
     # Half the source views checked per reference: faster.
-    "fast": {**_PAPER, "num_sources": 5},
+    "fast": {**_DEFAULT, "num_sources": 5},
     # Stricter: more confident and tighter depth agreement; fewer, more accurate points.
-    "high": {**_PAPER, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
+    "high": {**_DEFAULT, "min_confidence": 0.9, "max_rel_depth_diff": 0.005},
 }
 
 #: depth pixels of views fusion holds in memory at once (at least a reference and its sources):
@@ -86,13 +96,14 @@ RESIDENT_PIXELS = 1 << 23
 
 #: settings that records written before they existed lack, with the value that behaves as
 #: those records did: left out of the record while they have it, so such a record stays valid
-_RECORDED_SINCE = {"max_normal_error": None}
+_RECORDED_SINCE = {"max_normal_error": None, "free_space_margin": None, "free_space_views": 2}
 
 
 def main(workspace_dir, conf: str = "default", *, min_confidence: float | None = None,
          min_views: int | None = None, max_rel_depth_diff: float | None = None,
          max_reproj_error: float | None = None, min_source_score: float | None = None,
-         max_normal_error: float | None = None, output=None,
+         max_normal_error: float | None = None, free_space_margin: float | None = None,
+         free_space_views: int | None = None, output=None,
          overwrite: bool = False, progress: bool = True, masks=None, tiles=None, cluster=None,
          max_memory: int | None = None) -> dict:
     """Fuse the depth maps of a workspace into ``fused.ply`` (or ``output``).
@@ -101,8 +112,9 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     scoring at least ``min_source_score`` times the best one (:func:`~cider_pipeline.views.select_sources`),
     up to ``num_sources``, among the views with depth maps.
 
-    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check
-    (:mod:`cider_pipeline.fuse.consistency`).
+    ``max_normal_error`` (degrees; 0 = off) overrides the preset's normal check,
+    ``free_space_margin`` (relative depth; 0 = off) and ``free_space_views`` its free-space
+    check (:mod:`cider_pipeline.fuse.consistency`).
 
     ``masks``: a folder of object masks (one image per view, see
     :func:`~cider_pipeline.raster.find_masks`; white = object): pixels outside a view's mask are
@@ -119,7 +131,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     of a run in one piece (:mod:`cider_pipeline.fuse.tiles`), so the record does not tell them
     apart.
 
-    Returns a summary: ``output``, ``num_points``, ``views_histogram`` ``{k: points from k
+    Returns a summary: ``output``, ``num_points``, ``free_space_dropped`` (points the free-space
+    check dropped; None when off), ``views_histogram`` ``{k: points from k
     views}``, ``num_views`` (views fused), ``skipped_views`` (names of views without depth),
     ``time_s``, ``settings`` and ``skipped`` (True when an up-to-date result was kept); in
     tiles also ``tiles`` (``grid``, ``count``, ``resumed``: parts kept from an interrupted run,
@@ -141,7 +154,8 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
     settings = _settings(conf, {"min_confidence": min_confidence, "min_views": min_views,
                                 "max_rel_depth_diff": max_rel_depth_diff,
                                 "max_reproj_error": max_reproj_error, "min_source_score": min_source_score,
-                                "max_normal_error": max_normal_error})
+                                "max_normal_error": max_normal_error, "free_space_margin": free_space_margin,
+                                "free_space_views": free_space_views})
     output = root / ws.FUSED if output is None else Path(output)
     with running(root, create=False):
         present, missing = _views_with_depth(root)
@@ -172,6 +186,7 @@ def main(workspace_dir, conf: str = "default", *, min_confidence: float | None =
         summary = {
             "output": str(output),
             "num_points": stats["num_points"],
+            "free_space_dropped": stats.get("free_space_dropped"),
             "views_histogram": stats["views_histogram"],
             "num_views": len(present),
             "skipped_views": [v.name for v in missing],
@@ -212,6 +227,13 @@ def _settings(conf: str, overrides: dict) -> dict:
     if mne is not None and not float(mne) >= 0:
         raise CiderError(f"max_normal_error must be an angle in degrees (0 turns the check off), got {mne}")
     settings["max_normal_error"] = None if mne is None or float(mne) == 0 else float(mne)  # 0: off
+    fsm = settings["free_space_margin"]
+    if fsm is not None and not 0 <= float(fsm) < 1:
+        raise CiderError(f"free_space_margin must be a relative depth in [0, 1) (0 turns the check off), got {fsm}")
+    settings["free_space_margin"] = None if fsm is None or float(fsm) == 0 else float(fsm)  # 0: off
+    settings["free_space_views"] = int(settings["free_space_views"])
+    if settings["free_space_views"] < 1:
+        raise CiderError(f"free_space_views must be at least 1, got {settings['free_space_views']}")
     if settings["min_views"] < 1:
         raise CiderError(f"min_views must be at least 1, got {settings['min_views']}")
     return settings
@@ -297,7 +319,11 @@ def _fuse(root: Path, views: list[ws.View], mask_files: dict[str, Path], setting
     shapes, sources, resident = _fusion_inputs(root, views, settings)
     load = tile_parts.WorkspaceMaps(root, views, mask_files)
     with tqdm(total=len(views), desc="fuse", unit="view", disable=not progress) as bar:
-        return fuse_streamed(shapes, load, sources, resident, **_rules(settings), progress=lambda i: bar.update(1))
+        return fuse_streamed(shapes, load, sources, resident, **_rules(settings),
+                             free_space_margin=settings["free_space_margin"],
+                             free_space_views=settings["free_space_views"],
+                             load_depth=tile_parts.WorkspaceMaps(root, views, mask_files, colors=False),
+                             progress=lambda i: bar.update(1))
 
 
 def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], settings: dict, inputs: dict,
@@ -350,9 +376,21 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
     parts.append(settled)
     total = sum(m["points"] for m in metas.values()) + len(settled.points)
     hist: dict[int, int] = {}
+    # the free-space check, a rule per point, on the merged points chunk by chunk (the tiles fuse
+    # without it): the points a run in one piece keeps
+    keeps, dropped = None, None
+    if settings["free_space_margin"] is not None:
+        depth_maps = tile_parts.WorkspaceMaps(root, views, mask_files, colors=False)
+        keeps = [free_space_keep(c[0], shapes, depth_maps, min_confidence=settings["min_confidence"],
+                                 margin=settings["free_space_margin"], min_views=settings["free_space_views"])
+                 for c in tiling.merge(parts, n)]
+        dropped = int(sum(len(k) - int(np.count_nonzero(k)) for k in keeps))
+        total -= dropped
 
     def chunks():
-        for c in tiling.merge(parts, n):
+        for j, c in enumerate(tiling.merge(parts, n)):
+            if keeps is not None:
+                c = tuple(x[keeps[j]] for x in c)
             ks, cnt = np.unique(c[3], return_counts=True)
             for a, b in zip(ks, cnt):
                 hist[int(a)] = hist.get(int(a), 0) + int(b)
@@ -380,7 +418,8 @@ def _fuse_tiled(root: Path, views: list[ws.View], mask_files: dict[str, Path], s
                       "max_tries": max(m["tries"] for m in metas.values()),
                       "margin_links": round(max(m["margin"] for m in metas.values()) / link, 3) if link > 0 else 0.0,
                       "survey_seconds": round(survey_s, 3)}
-    return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view}, extra
+    return {"num_points": total, "views_histogram": dict(sorted(hist.items())), "per_view": per_view,
+            "free_space_dropped": dropped}, extra
 
 
 def _depth_shape(root: Path, v: ws.View) -> tuple[int, int]:

@@ -35,6 +35,21 @@ For every reference view ``r`` (in order) and every pixel with ``conf >= min_con
    and the consistent ``X_s``; its colour is the mean of those pixels' colours in their
    own images (rounded to uint8); its normal the normalised mean of their normals.
 
+5. With ``free_space_margin`` set (the ``default`` preset: 0.75 %, at least 2 views; off in
+   :func:`fuse_views` unless given), the **free-space check** runs on the fused cloud, against
+   *every* view with a depth map, not only the sources: a point is dropped when in at least
+   ``free_space_views`` views it projects onto a valid pixel (confident, inside the mask) and
+   lies in front of the depth of every valid pixel of the 3 x 3 window there,
+   ``z_v(X) < (1 - free_space_margin) min d_v``: those views see a surface *behind* the point
+   through the space it claims to fill, as in the visibility-based fusion of Merrell et al.
+   (ICCV 2007) and OpenMVS.  A point *behind* a view's surface (occluded there) is no evidence
+   against it.  What it drops are the halos along silhouettes (mixed foreground/background
+   pixels, consistent across neighbouring views, so the consistency check keeps them, but seen
+   through by views at wider angles) and floaters (docs/BENCHMARKS.md, "The free-space check":
+   DTU's silhouette consistency 94.7 -> 97.3 %, the temple 6 % fewer points and a higher
+   F-score).  The window's minimum makes a point at a view's depth edge, which the nearest
+   pixel may miss by one, no evidence; two views, so that one view's hole is not.
+
 Normals come from the depth maps: the cross product of the back-projected horizontal and
 vertical neighbours (central differences; one-sided where a neighbour is missing or is across a
 depth edge, i.e. differs by more than ``EDGE_REL_DEPTH`` relative depth), oriented toward the
@@ -46,8 +61,9 @@ emitted n times.  Used pixels remain valid *evidence* for later references.  The
 on the order of the views and is deterministic.
 
 The per-pixel work (back-projection, normals, the consistency check, each reference's
-bookkeeping, the points' sums) runs in a small compiled kernel where the install built it
-(:mod:`cider_pipeline.fuse.kernel`; its timings in docs/BENCHMARKS.md), in numpy otherwise:
+bookkeeping, the points' sums, the free-space check's projections) runs in a small compiled
+kernel where the install built it (:mod:`cider_pipeline.fuse.kernel`; its timings in
+docs/BENCHMARKS.md), in numpy otherwise:
 the same bytes either way.
 """
 from __future__ import annotations
@@ -68,6 +84,7 @@ THREADS = min(8, os.cpu_count() or 1)  # per-view work (reading, decoding, norma
 _BLOCK = 65536  # (sources x candidates) checked at once: temporaries of 512 KiB, within L2
 _THREADED_BLOCKS = 4  # a reference's blocks are checked in threads when it has at least this many
 _THREADED_NORMALS = 32768  # normals of the views in threads when the views need this many on average
+_FREE_SPACE_CHUNK = 1 << 19  # points projected at once by the free-space check (temporaries of 4 MiB each)
 
 
 @dataclass
@@ -173,6 +190,7 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
                max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0,
                min_views: int = 3, masks: Sequence[np.ndarray | None] | None = None, *,
                dedup: bool = True, max_normal_error: float | None = None,
+               free_space_margin: float | None = None, free_space_views: int = 2,
                progress: Callable[[int], None] | None = None) -> FusionResult:
     """Fuse depth maps by geometric consistency (see the module docstring for the method), all
     views in memory: :func:`fuse_streamed` with every view resident.
@@ -191,13 +209,16 @@ def fuse_views(depths: Sequence[np.ndarray], confs: Sequence[np.ndarray] | None,
 
     return fuse_streamed([np.shape(d) for d in depths], load, sources, n, min_confidence=min_confidence,
                          max_rel_depth_diff=max_rel_depth_diff, max_reproj_error=max_reproj_error,
-                         min_views=min_views, dedup=dedup, max_normal_error=max_normal_error, progress=progress)
+                         min_views=min_views, dedup=dedup, max_normal_error=max_normal_error,
+                         free_space_margin=free_space_margin, free_space_views=free_space_views, progress=progress)
 
 
 def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewMaps],
                   sources: Sequence[Sequence[int]], resident: int, *, min_confidence: float = 0.8,
                   max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0, min_views: int = 3,
                   dedup: bool = True, max_normal_error: float | None = None,
+                  free_space_margin: float | None = None, free_space_views: int = 2,
+                  load_depth: Callable[[int], ViewMaps] | None = None,
                   progress: Callable[[int], None] | None = None, refs: Sequence[int] | None = None,
                   region: Region | None = None, pixels: bool = False) -> FusionResult:
     """Fuse the views ``0 .. len(shapes) - 1`` (view ``i``: an HxW depth map of ``shapes[i]``,
@@ -215,8 +236,11 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     sources x candidates); its points' sums (position, normal, colour) are taken over the
     reference pixel first and then the consistent source pixels in the order of the sources,
     as the plain per-pair loop does (``tests/fuse/fuse_reference.py``).
-    ``max_normal_error``: degrees, or None (no normal check).  ``progress(i)`` is called after
-    reference view ``i``.
+    ``max_normal_error``: degrees, or None (no normal check).  ``free_space_margin`` (relative
+    depth, or None: no free-space check) and ``free_space_views``: the free-space check on the
+    cloud (module docstring, step 5), view by view after the references: a view still in memory
+    from its tables, the others read again by ``load_depth(i)`` (default ``load``; its colours
+    are not needed).  ``progress(i)`` is called after reference view ``i``.
 
     ``refs``: the reference views, ascending (default: all); the others are read only as
     sources.  ``region`` (a :class:`Region`): only the reference pixels whose points lie in
@@ -229,12 +253,19 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
     ``stats``: ``num_points``, ``views_histogram`` ``{k: points seen by k views}``, and per
     reference view, in order (``per_view``): ``candidates`` (confident pixels), ``already_fused``
     (skipped by dedup), ``fused`` (points emitted with this view as reference).  ``ref_pixels``
-    (each point's flat reference pixel) is filled with ``pixels`` or a ``region``.
+    (each point's flat reference pixel) is filled with ``pixels`` or a ``region``;
+    ``free_space_dropped``: the points the free-space check dropped (None when off).  The check
+    is for runs over all of space: not with a ``region`` (tiles check their merged points,
+    :func:`free_space_keep`).
     """
     n = len(shapes)
     if min_views < 1:
         raise ValueError(f"fuse_views: min_views must be >= 1, got {min_views}")
     min_cos_normal = _min_cos_normal(max_normal_error)
+    _check_free_space(free_space_margin, free_space_views)
+    if free_space_margin is not None and region is not None:
+        raise ValueError("fuse_streamed: the free-space check needs all of space, not a region "
+                         "(check the merged points with free_space_keep)")
     refs = list(range(n)) if refs is None else [int(r) for r in refs]
     if any(b <= a for a, b in zip(refs, refs[1:])):
         raise ValueError("fuse_streamed: refs must be ascending, without repeats")
@@ -281,12 +312,19 @@ def fuse_streamed(shapes: Sequence[tuple[int, int]], load: Callable[[int], ViewM
                     progress(refs[k])
             r = end
 
+        dropped = None
+        if free_space_margin is not None:
+            dropped, reads = _free_space_check(V, pool, out, shapes, load if load_depth is None else load_depth,
+                                               min_confidence, free_space_margin, free_space_views)
+            loads += reads
+
     num_views = np.concatenate(out["count"]) if out["count"] else np.zeros(0, np.int32)
     ks, cnt = np.unique(num_views, return_counts=True)
     stats = {
         "num_points": int(num_views.size),
         "views_histogram": {int(a): int(b) for a, b in zip(ks, cnt)},
         "per_view": [{k: v for k, v in p.items() if not k.startswith("undecided")} for p in per_view],
+        "free_space_dropped": dropped,
     }
     if region is not None:
         stats["undecided"] = int(sum(p.get("undecided", 0) for p in per_view))
@@ -494,6 +532,134 @@ def _consistent_pairs(V: _Views, geo: _SourceGeometry, Pr: np.ndarray, flat_r: n
     return cand, g_s
 
 
+# --- the free-space check: the fused cloud against every view -------------------------------
+
+def _free_space_check(V: _Views, pool, out: dict, shapes, load_depth: Callable[[int], ViewMaps],
+                      min_confidence: float, margin: float, min_views: int) -> tuple[int, int]:
+    """Drops from ``out`` (in place) the points that lie in the free space of at least
+    ``min_views`` views (module docstring, step 5); returns how many it dropped and how many
+    views it read.  Each view's depth and validity from memory where it is still there, else
+    from ``load_depth``."""
+    if not out["points"]:
+        return 0, 0
+    XP = np.concatenate(out["points"]).astype(np.float64)  # (P, 3): the kernel's layout
+    X = XP.T  # (3, P): numpy's
+    # each reference's points are one piece; a piece whose bounding box lies wholly outside a
+    # view's image is not projected into it (none of its points could fall on a pixel)
+    sizes = [len(p) for p in out["points"]]
+    starts = np.cumsum([0] + sizes)
+    corners = np.stack([np.stack(np.meshgrid(*zip(p.min(0), p.max(0)), indexing="ij"), -1).reshape(8, 3)
+                        if len(p) else np.zeros((8, 3)) for p in out["points"]]).astype(np.float64)  # (pieces, 8, 3)
+    nonempty = np.array(sizes) > 0
+
+    def seen_through(i):  # the points lying in view i's free space (indices into the cloud), and whether it was read
+        pieces = np.flatnonzero(nonempty & _may_fall_inside(corners, shapes[i], _projection(V.cameras[i])))
+        if not len(pieces):
+            return np.zeros(0, np.int64), False
+        if V.resident(i):
+            a, (h, w) = V.start(i), V.shape[i]
+            depth, valid, cam = V.depth[i], V.valid[a:a + h * w].reshape(h, w), V.camera[i]
+        else:
+            depth, valid, cam = _prepared(load_depth(i), shapes[i], i, min_confidence, colors=False)[:3]
+        if len(pieces) == int(np.count_nonzero(nonempty)):
+            return _in_free_space(X, depth, valid, cam, margin, V.kernel, XP), not V.resident(i)
+        idx = np.concatenate([np.arange(starts[j], starts[j + 1]) for j in pieces])
+        return idx[_in_free_space(X[:, idx], depth, valid, cam, margin, V.kernel,
+                                  None if V.kernel is None else XP[idx])], not V.resident(i)
+
+    found = list(pool.map(seen_through, range(len(shapes))))
+    hits = [h for h, _ in found]
+    counts = np.bincount(np.concatenate(hits), minlength=X.shape[1]) if hits else np.zeros(X.shape[1], np.int64)
+    keep = counts < min_views
+    start = 0
+    for j, c in enumerate(out["count"]):  # the per-reference pieces, filtered
+        k = keep[start:start + len(c)]
+        start += len(c)
+        for key in ("points", "colors", "normals", "count", "ref") + (("pix",) if out["pix"] else ()):
+            out[key][j] = out[key][j][k]
+    return int(np.count_nonzero(~keep)), sum(read for _, read in found)
+
+
+def free_space_keep(points: np.ndarray, shapes: Sequence[tuple[int, int]], load_depth: Callable[[int], ViewMaps],
+                    *, min_confidence: float, margin: float, min_views: int = 2) -> np.ndarray:
+    """(P,) bool: which of the fused ``points`` (P, 3) the free-space check keeps (module
+    docstring, step 5), against the views ``0 .. len(shapes) - 1`` read one at a time by
+    ``load_depth(i)`` (colours not needed).  The check is a rule per point, so a cloud checked
+    in pieces (tiles' merged chunks) keeps what :func:`fuse_streamed` keeps over all of it."""
+    _check_free_space(margin, min_views)
+    points = np.asarray(points, dtype=np.float32)
+    counts = np.zeros(len(points), np.int64)
+    if not len(points):
+        return counts < min_views
+    XP = np.ascontiguousarray(points.astype(np.float64))
+    X = XP.T
+    corners = np.stack(np.meshgrid(*zip(points.min(0), points.max(0)), indexing="ij"), -1).reshape(1, 8, 3)
+    kern = kernel.KERNEL
+    for i in range(len(shapes)):
+        m = load_depth(i)
+        if not _may_fall_inside(corners.astype(np.float64), shapes[i], _projection(m.camera))[0]:
+            continue
+        depth, valid, cam = _prepared(m, shapes[i], i, min_confidence, colors=False)[:3]
+        hit = _in_free_space(X, depth, valid, cam, margin, kern, XP if kern is not None else None)
+        counts += np.bincount(hit, minlength=len(points))
+    return counts < min_views
+
+
+def _may_fall_inside(corners: np.ndarray, shape: tuple[int, int], P: np.ndarray) -> np.ndarray:
+    """Per box (its 8 ``corners``, (boxes, 8, 3)): False where the box surely projects outside
+    the image of ``shape`` through the projection ``P`` (3x4): every corner in front of the camera
+    and all of them beyond one side of the image (the projection of a box is the hull of its
+    corners' there)."""
+    h, w = shape
+    x, y, z = corners[..., 0], corners[..., 1], corners[..., 2]
+    zs = P[2, 0] * x + P[2, 1] * y + P[2, 2] * z + P[2, 3]
+    front = np.all(zs > 0, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        us = (P[0, 0] * x + P[0, 1] * y + P[0, 2] * z + P[0, 3]) / zs
+        vs = (P[1, 0] * x + P[1, 1] * y + P[1, 2] * z + P[1, 3]) / zs
+    beyond = np.all(us < 0, 1) | np.all(us >= w, 1) | np.all(vs < 0, 1) | np.all(vs >= h, 1)
+    return ~(front & beyond)
+
+
+def _in_free_space(X: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: Camera, margin: float,
+                   kern=None, XP: np.ndarray | None = None) -> np.ndarray:
+    """The indices of the points ``X`` (3, P) that project onto a ``valid`` pixel of the view
+    and lie in front of every valid depth of its 3 x 3 window by more than ``margin`` of it.
+    With the compiled kernel ``kern`` the same from ``XP``, the same points as C-contiguous (P, 3)."""
+    h, w = depth.shape
+    Pm = _projection(cam)
+    # the nearest surface of each pixel's 3 x 3 window (invalid pixels: none, +inf)
+    near = np.pad(np.where(valid, depth, np.float32(np.inf)).astype(np.float32), 1, constant_values=np.inf)
+    wmin = near[1:h + 1, 1:w + 1].copy()
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            np.minimum(wmin, near[dr:dr + h, dc:dc + w], out=wmin)
+    # what a point's depth must be below to be seen through: 0 (never) where the pixel is not valid
+    limit = np.where(valid, wmin.astype(np.float64) * (1.0 - margin), 0.0).ravel()
+    if kern is not None:
+        return kern.free_space(XP, Pm, limit, w, h)
+    found = []
+    for a in range(0, X.shape[1], _FREE_SPACE_CHUNK):  # a chunk of points at a time: bounded temporaries
+        x, y, z = X[:, a:a + _FREE_SPACE_CHUNK]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zs = Pm[2, 0] * x + Pm[2, 1] * y + Pm[2, 2] * z + Pm[2, 3]
+            izs = 1.0 / zs
+            us = np.floor((Pm[0, 0] * x + Pm[0, 1] * y + Pm[0, 2] * z + Pm[0, 3]) * izs)
+            vs = np.floor((Pm[1, 0] * x + Pm[1, 1] * y + Pm[1, 2] * z + Pm[1, 3]) * izs)
+            idx = np.flatnonzero((zs > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h))
+        f = vs[idx].astype(np.int64) * w + us[idx].astype(np.int64)
+        hit = zs[idx] < limit[f]
+        found.append(a + idx[hit])
+    return np.concatenate(found) if found else np.zeros(0, np.int64)
+
+
+def _check_free_space(margin: float | None, views: int) -> None:
+    if margin is not None and not 0 < float(margin) < 1:
+        raise ValueError(f"free_space_margin must be a relative depth in (0, 1), got {margin}")
+    if int(views) < 1:
+        raise ValueError(f"free_space_views must be >= 1, got {views}")
+
+
 # --- the per-pixel tables the rule reads -----------------------------------------------------
 
 class _Views:
@@ -524,6 +690,7 @@ class _Views:
         self.slot_view = np.full(capacity + 1, -1, np.int64)  # slot -> the view in it (the sentinel's: -1)
         self.depth: dict[int, np.ndarray] = {}
         self.camera: dict[int, Camera] = {}
+        self.cameras: dict[int, Camera] = {}  # every view's camera once it was read (kept when it is dropped)
         self.proj: dict[int, np.ndarray] = {}
         self._used_of_dropped: dict[int, np.ndarray] = {}  # view -> its used flags, bit-packed
         # with a Region and dedup: the pixels perhaps used by a point not known here (Region)
@@ -571,6 +738,7 @@ class _Views:
         size = depth.size
         self.offset[i] = a
         self.depth[i], self.camera[i], self.proj[i] = depth, cam, _projection(cam)
+        self.cameras[i] = cam
         self.valid[a:a + size] = valid.ravel()
         if i in self._used_of_dropped:
             self.used[a:a + size] = np.unpackbits(self._used_of_dropped.pop(i), count=size).astype(bool)
@@ -647,14 +815,15 @@ class _SourceGeometry:
         self.W, self.H, self.offset = self.W1[:, None], self.H1[:, None], self.offset1[:, None]
 
 
-def _prepared(m: ViewMaps, shape: tuple[int, int], i: int, min_confidence: float) -> tuple:
-    """(depth float32, valid, camera, colours or None) of a loaded view, its shapes checked."""
+def _prepared(m: ViewMaps, shape: tuple[int, int], i: int, min_confidence: float, colors: bool = True) -> tuple:
+    """(depth float32, valid, camera, colours or None) of a loaded view, its shapes checked
+    (``colors=False``: the colours are left out, None)."""
     depth = np.ascontiguousarray(m.depth, dtype=np.float32)
     if depth.shape != tuple(shape) or (m.camera.height, m.camera.width) != depth.shape:
         raise ValueError(f"fuse_views: depth map {i} is {depth.shape[::-1]} (WxH) but its camera "
                          f"is {m.camera.width}x{m.camera.height} (expected {tuple(shape)[::-1]}); "
                          "pass cameras at the depth resolution")
-    color = m.color.result() if isinstance(m.color, Future) else m.color
+    color = None if not colors else m.color.result() if isinstance(m.color, Future) else m.color
     if color is not None:
         color = np.asarray(color)
         if color.shape != depth.shape + (3,):

@@ -39,6 +39,7 @@ def test_tiled_stage_writes_the_one_piece_ply_and_record(sphere_ws, tiles, margi
     record = ws.read_record(root, "fuse")
     assert record["per_view"] == one_record["per_view"]
     assert record["summary"]["views_histogram"] == one_record["summary"]["views_histogram"]
+    assert record["summary"]["free_space_dropped"] == one_record["summary"]["free_space_dropped"] is not None
     assert s["tiles"]["count"] == {4: 4, "3x3": 9, "2x2x2": 8}[tiles] and s["tiles"]["resumed"] == 0
     assert not (root / parts.PARTS_DIR).exists()  # the parts are removed once the PLY is written
     # the PLY is the one-piece run's: a one-piece request finds it up to date

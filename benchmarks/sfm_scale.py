@@ -7,6 +7,10 @@ its GT cameras written as a Middlebury ``*_par.txt``; then `cider sfm` (``sfm.ma
 each timed per stage (the record's ``stage_times``) and scored by `cider eval poses`.
 
     python benchmarks/sfm_scale.py --views 200 --variants sequential:incremental sequential:global
+
+Not yet run at that size: the generator keeps a whole scene in memory, and 200 views of 640x480 grew past 22 GB
+and were killed (2026-12-23); a 20-view trial at 320x240 registered 20 of 20. Long sequences need the scene
+rendered and written view by view first.
 """
 from __future__ import annotations
 

@@ -27,6 +27,7 @@ DATA = REPO.parent / "shared" / "data"
 SETS = {  # images, GT cameras, masks, recall at (GT units)
     "templeSparseRing": ("templeSparseRing", "templeSparseRing/templeSR_par.txt", None, ()),
     "dtu_scan37": ("dtu_scan37/images", "dtu_scan37/cameras.npz", "dtu_scan37/mask", (0.5, 1.0)),
+    "fountain-P11": ("fountain-P11/images", "fountain-P11/gt_dense_cameras", None, ()),
 }
 #: name -> (preset, overrides)
 VARIANTS = {

@@ -575,7 +575,8 @@ def _validate_and_keep_best(run: Path, t: _Training, val: _Validation, c: dict, 
 def _finish(run: Path, t: _Training, val: _Validation, c: dict, it: int, best: float, log,
             dev) -> tuple[float, dict]:
     """Save ``last.pt``, validate the final weights and write ``best.pt`` when they beat ``best``
-    (or nothing validates, or none exists yet); returns the best score and the final validation."""
+    (or nothing validates, or none exists yet), then ``last.pt`` again with that best score, so a
+    resumed run compares its validations with it; returns the best score and the final validation."""
     _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
     final, score = _validation(t, val, c, dev) if val else ({}, float("-inf"))
     if final:
@@ -584,6 +585,7 @@ def _finish(run: Path, t: _Training, val: _Validation, c: dict, it: int, best: f
         best = score if final else best
         save_checkpoint(run / "best.pt", t.judged, t.config,
                         {"iteration": it, **final, "settings": json.loads(json.dumps(c))})
+        _save_state(run / "last.pt", t.model, t.config, t.opt, t.sched, it, best, c, t.shadow)
     return best, final.get("val", {})
 
 

@@ -245,3 +245,18 @@ def test_the_growing_cache_adds_the_seeded_scenes_and_each_epoch_reads_them(tmp_
     log = [json.loads(ln) for ln in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["scenes"] for r in log if "scenes" in r][0] == 3
     assert loop.start_growing(train, dict(c, grow_scenes=0), seed=5) is None
+
+
+def test_a_resumed_run_keeps_the_final_validation_of_the_run_before_as_the_best_to_beat(tmp_path, monkeypatch):
+    # `cider train --iterations 0` validates the initial weights; a resumed run's worse validations
+    # must not replace that best.pt
+    real = _workspace_with_keypoints(tmp_path)
+    run = tmp_path / "run"
+    monkeypatch.setitem(loop.confs, "tiny", {**loop.confs["tiny"], "val_every": 2})
+    shares = iter([0.8, 0.5, 0.5, 0.5])  # the first run's final validation (iteration 0), then 2, 4, final 4
+    monkeypatch.setattr(loop, "validate", lambda *a, **k: {"keypoint_within_1": next(shares), "keypoints": 10})
+    loop.main(run, "tiny", iterations=0, num_scenes=1, progress=False, real_val=[real])
+    assert torch.load(run / "last.pt", weights_only=True)["best_val"] == 0.8
+    loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, resume=True, real_val=[real])
+    _, meta = load_checkpoint(run / "best.pt")
+    assert meta["extra"]["iteration"] == 0 and meta["extra"]["real_val_within_1"] == 0.8

@@ -627,6 +627,14 @@ def check(out):
               help="A workspace of real photos (from `cider sfm`) held out from training: best.pt is the "
                    "checkpoint whose depth agrees best (share within 1 %) with its SfM keypoints, instead of "
                    "the best on the synthetic validation; repeatable.")
+@click.option("--pseudo-labels", "pseudo_labels", multiple=True, type=click.Path(),
+              help="A workspace of real photos whose depth stage has run: its own depth where its views "
+                   "agree becomes labels (RUN_DIR/data/pseudo/), whose batches add a supervised loss "
+                   "(self-training); repeatable. Not also a --real-val.")
+@click.option("--pseudo-every", type=int, default=2, show_default=True,
+              help="Add a pseudo-labelled batch every this many iterations.")
+@click.option("--pseudo-weight", type=float, default=1.0, show_default=True,
+              help="Weight of the pseudo-labelled batches' loss against the synthetic one.")
 @click.option("--ema", type=float, default=0.0, show_default=True,
               help="Validate and write an exponential moving average of the weights with this decay "
                    "(e.g. 0.999; 0 = off: the last step's weights).")
@@ -656,6 +664,7 @@ def train(run_dir, preset, export_path, **o):
         return
     o["self_supervised"] = list(o["self_supervised"]) or None
     o["real_val"] = list(o["real_val"]) or None
+    o["pseudo_labels"] = list(o["pseudo_labels"]) or None
     s = loop.main(run_dir, preset, **o)
     what = "real-photo keypoints" if o["real_val"] else "synthetic validation"
     click.echo(f"train: {s['iterations']} iterations in {s['seconds']:.0f} s; best share within 1 % "

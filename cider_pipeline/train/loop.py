@@ -15,6 +15,7 @@ differ by a constant factor only.
 The run folder holds::
 
     RUN/data/            the synthetic scene cache (``--data synthetic``), resumable
+    RUN/data/pseudo/     the pseudo-labelled scenes of ``--pseudo-labels`` workspaces (:mod:`.pseudolabels`)
     RUN/last.pt          model, optimizer, scheduler, iteration and RNG states (resume)
     RUN/best.pt          the best checkpoint on the validation scenes (cider checkpoint format)
     RUN/log.jsonl        one JSON line per logged iteration and per validation
@@ -34,11 +35,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .. import workspace as ws
 from ..device import pick_device
 from ..model import CIDER, PRESETS, ModelConfig, cider_loss, confidence_loss, confidence_targets, depth_to_ordinal
 from ..model.checkpoint import load_checkpoint, save_checkpoint
 from ..model.ema import update_ema
 from ..utils import CiderError, atomic_path
+from . import pseudolabels
 from .dataset import MVSDataset
 from .realdata import DEFAULTS as REAL_DATA_DEFAULTS
 from .realdata import AdaptData, batchnorm_modules, self_supervised_loss, validate
@@ -237,7 +240,8 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          max_minutes: float | None = None, self_supervised=None, self_every: int = 4,
          self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None,
          ema: float = 0.0, conf_weight: float | None = None, grow_scenes: int | None = None,
-         scene_family: str | None = None, texture_dir=None) -> dict:
+         scene_family: str | None = None, texture_dir=None, pseudo_labels=None,
+         pseudo_every: int = 2, pseudo_weight: float = 1.0) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
@@ -263,6 +267,12 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     cache up to this count while the run trains, and every epoch reads what is there, so a long
     run meets new scenes (which ones, by a given iteration, depends on the machine's speed).
     ``scene_family``, ``texture_dir``: :class:`SceneConfig`'s ``family`` and ``texture_dir``.
+
+    ``pseudo_labels``: workspaces of real photos whose depth stage has run: each becomes a scene of
+    pseudo-labels (:mod:`.pseudolabels`: their own depth where their views agree) in
+    ``RUN/data/pseudo/``, and every ``pseudo_every``-th iteration adds ``pseudo_weight`` times the
+    supervised loss (depth, and confidence with ``conf_weight``) of a batch of their crops, batch
+    norm on its running statistics as for the self-supervised batches.
     """
     c = _settings(conf, {"iterations": iterations, "num_depths": num_depths, "crop": crop,
                          "batch_size": batch_size, "optimizer": optimizer, "lr": lr,
@@ -271,20 +281,22 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
                          "texture_dir": None if texture_dir is None else str(texture_dir)},
                   variant=variant, seed=seed, data=data, ema=ema, self_supervised=self_supervised,
                   self_every=self_every, self_weight=self_weight,
-                  self_sparse_weight=self_sparse_weight, real_val=real_val)
+                  self_sparse_weight=self_sparse_weight, real_val=real_val, pseudo_labels=pseudo_labels,
+                  pseudo_every=pseudo_every, pseudo_weight=pseudo_weight)
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     dev = pick_device(device)
     seed_everything(seed)
     train_set, val = _datasets(run, data, c, seed, progress)
     real = _self_supervised_data(self_supervised, c)
+    pseudo = _pseudo_data(run, c, seed)
     val.real_samples = _real_validation_samples(real_val, c, seed)
     t = _build_training(c, variant, init_checkpoint, ema, dev)
     it, best = _resume_or_start(run, t, c, seed, resume)
     with open(run / "log.jsonl", "a") as log:
         t_start = time.time()
         it, best = _train(run, t, train_set, val, real, c, seed, it, best, log, t_start, dev,
-                          progress, max_minutes)
+                          progress, max_minutes, pseudo)
         best, final = _finish(run, t, val, c, it, best, log, dev)
     return {"iterations": it, "best_val_within_1": best, "final_val": final,
             "seconds": time.time() - t_start, "run": str(run)}
@@ -292,7 +304,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
 
 def _settings(conf: str, overrides: dict, *, variant: str, seed: int, data: str, ema: float,
               self_supervised, self_every: int, self_weight: float, self_sparse_weight: float,
-              real_val) -> dict:
+              real_val, pseudo_labels=None, pseudo_every: int = 2, pseudo_weight: float = 1.0) -> dict:
     """The preset ``conf`` with the given overrides and the run's options (recorded in
     ``last.pt`` and ``best.pt``)."""
     if conf not in confs:
@@ -314,7 +326,39 @@ def _settings(conf: str, overrides: dict, *, variant: str, seed: int, data: str,
             raise CiderError("--self-every must be >= 1 and --self-weight >= 0")
     if real_val:
         c["real_val"] = [str(p) for p in real_val]
+    if pseudo_labels:
+        c["pseudo_labels"] = [str(p) for p in pseudo_labels]
+        c["pseudo_every"], c["pseudo_weight"] = int(pseudo_every), float(pseudo_weight)
+        if c["pseudo_every"] < 1 or c["pseudo_weight"] < 0:
+            raise CiderError("--pseudo-every must be >= 1 and --pseudo-weight >= 0")
+        overlap = set(map(_same_path, c["pseudo_labels"])) & set(map(_same_path, c.get("real_val", [])))
+        if overlap:
+            raise CiderError(f"{sorted(overlap)[0]}: a workspace cannot be both trained on (--pseudo-labels) "
+                             "and held out (--real-val)")
     return c
+
+
+def _same_path(p) -> str:
+    return str(Path(p).resolve())
+
+
+def _pseudo_data(run: Path, c: dict, seed: int) -> MVSDataset | None:
+    """The pseudo-labelled scenes of ``c["pseudo_labels"]`` (made or kept in ``RUN/data/pseudo/``),
+    as random augmented crops; None without them."""
+    if not c.get("pseudo_labels"):
+        return None
+    scenes = []
+    for k, p in enumerate(c["pseudo_labels"]):
+        out = run / "data" / "pseudo" / f"{k:02d}_{Path(p).resolve().name}"
+        long_side = max(max(v.camera.width, v.camera.height) for v in ws.load_views(p))
+        reduce = max(1, round(long_side / max(c["image_size"])))
+        pseudolabels.build_scene(p, out, pseudolabels.PseudoSettings(reduce=reduce))
+        scenes.append(out)
+    ds = MVSDataset(scenes, num_views=c["num_views"], num_depths=c["num_depths"], crop=tuple(c["crop"]),
+                    augment=True, seed=seed + 2, top_k=c.get("top_k"))
+    if len(ds) == 0:
+        raise CiderError(f"{c['pseudo_labels'][0]}: no pseudo-labelled views with sources")
+    return ds
 
 
 @dataclass
@@ -437,7 +481,7 @@ def _resume_or_start(run: Path, t: _Training, c: dict, seed: int, resume: bool) 
 
 def _train(run: Path, t: _Training, train_set, val: _Validation, real: list, c: dict, seed: int,
            it: int, best: float, log, t_start: float, dev, progress: bool,
-           max_minutes: float | None) -> tuple[int, float]:
+           max_minutes: float | None, pseudo: MVSDataset | None = None) -> tuple[int, float]:
     """Step from iteration ``it`` to ``c["iterations"]`` (or until ``max_minutes``), logging,
     validating and saving ``last.pt`` on their schedules; returns the iteration and best score.
     A run that grows its scene cache (``grow_scenes``) reads the cache afresh every epoch."""
@@ -456,7 +500,7 @@ def _train(run: Path, t: _Training, train_set, val: _Validation, real: list, c: 
             loader = torch.utils.data.DataLoader(train_set, batch_size=c["batch_size"], shuffle=True,
                                                  drop_last=True, generator=gen, num_workers=0)
             for b in loader:
-                step = _train_step(t, b, real, c, seed, it, dev)
+                step = _train_step(t, b, real, c, seed, it, dev, pseudo)
                 if step is None:
                     continue
                 it += 1
@@ -478,12 +522,42 @@ def _train(run: Path, t: _Training, train_set, val: _Validation, real: list, c: 
     return it, best
 
 
-def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, dev) -> dict | None:
+def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, dev,
+                pseudo: MVSDataset | None = None) -> dict | None:
     """One optimizer step on batch ``b`` (every ``self_every``-th adds the self-supervised loss of
-    a real crop) and the average's update; None when the batch has no valid pixel."""
+    a real crop, every ``pseudo_every``-th the supervised loss of a pseudo-labelled batch) and the
+    average's update; None when the batch has no valid pixel."""
     D = random.choice(c["depth_choices"]) if c.get("depth_choices") else c["num_depths"]
-    out = t.model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
-                  b["depth_min"].to(dev), b["depth_max"].to(dev), D)
+    sup = _supervised_loss(t.model, b, c, D, dev)
+    if sup is None:
+        return None
+    loss, out, gt, mask, conf_terms = sup
+    ss_terms = None
+    if real and (it + 1) % c["self_every"] == 0:
+        loss_ss, ss_terms = _self_supervised_loss(t.model, real, seed, it, D, dev)
+        loss = loss + c["self_weight"] * loss_ss
+    pseudo_terms = None
+    if pseudo is not None and (it + 1) % c["pseudo_every"] == 0:
+        pl = _pseudo_loss(t.model, pseudo, c, seed, it, D, dev)
+        if pl is not None:
+            loss = loss + c["pseudo_weight"] * pl[0]
+            pseudo_terms = pl[1]
+    t.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    t.opt.step()
+    t.sched.step()
+    if t.shadow is not None:
+        update_ema(t.shadow, t.model, t.ema, buffers=True)  # training moves batch norm's statistics
+    return {"loss": float(loss.detach()), "depth": out["depth"], "gt": gt, "mask": mask,
+            "self_supervised": ss_terms, "confidence": conf_terms, "pseudo": pseudo_terms}
+
+
+def _supervised_loss(model, b: dict, c: dict, D: int, dev):
+    """(loss, output, GT, mask, confidence terms) of a batch with depth labels: the heads' depth
+    loss (normalised by the depth range with ``normalize_loss``) plus ``conf_weight`` times the
+    confidence loss; None when the batch has no pixel to learn from."""
+    out = model(b["images"].to(dev), b["K"].to(dev), b["R"].to(dev), b["t"].to(dev),
+                b["depth_min"].to(dev), b["depth_max"].to(dev), D)
     gt, mask = b["depth_gt"].to(dev), b["mask"].to(dev)
     depth_mask = mask & b["visible"].to(dev) if c.get("depth_visible_only") else mask
     if depth_mask.sum() == 0:
@@ -497,18 +571,29 @@ def _train_step(t: _Training, b: dict, real: list, c: dict, seed: int, it: int, 
     if c.get("conf_weight"):
         loss_c, conf_terms = _confidence_term(out, b, gt, mask, D, dev)
         loss = loss + c["conf_weight"] * loss_c
-    ss_terms = None
-    if real and (it + 1) % c["self_every"] == 0:
-        loss_ss, ss_terms = _self_supervised_loss(t.model, real, seed, it, D, dev)
-        loss = loss + c["self_weight"] * loss_ss
-    t.opt.zero_grad(set_to_none=True)
-    loss.backward()
-    t.opt.step()
-    t.sched.step()
-    if t.shadow is not None:
-        update_ema(t.shadow, t.model, t.ema, buffers=True)  # training moves batch norm's statistics
-    return {"loss": float(loss.detach()), "depth": out["depth"], "gt": gt, "mask": mask,
-            "self_supervised": ss_terms, "confidence": conf_terms}
+    return loss, out, gt, mask, conf_terms
+
+
+def _pseudo_loss(model, pseudo: MVSDataset, c: dict, seed: int, it: int, D: int, dev):
+    """(loss, logged terms) of a batch of pseudo-labelled crops chosen from seed and iteration, batch
+    norm on its running statistics (as :func:`_self_supervised_loss`); None without labels in it."""
+    rng = np.random.default_rng([seed, it, 2])
+    idx = rng.integers(len(pseudo), size=c["batch_size"])
+    b = torch.utils.data.default_collate([pseudo[int(i)] for i in idx])
+    bns = batchnorm_modules(model)
+    modes = [m.training for m in bns]
+    for m in bns:
+        m.eval()
+    try:
+        sup = _supervised_loss(model, b, c, D, dev)
+    finally:
+        for m, mode in zip(bns, modes):
+            m.training = mode
+    if sup is None:
+        return None
+    loss, out, gt, mask, conf_terms = sup
+    m = depth_metrics(out["depth"].detach().cpu(), gt.cpu(), mask.cpu())
+    return loss, {"loss": float(loss.detach()), "within_1": m["within_1"], "confidence": conf_terms}
 
 
 def _confidence_term(out: dict, b: dict, gt, mask, D: int, dev):
@@ -542,6 +627,8 @@ def _log_step(log, bar, step: dict, t: _Training, c: dict, it: int, loss_avg: fl
             rec["self_supervised"] = step["self_supervised"]
         if step.get("confidence") is not None:
             rec["confidence"] = step["confidence"]
+        if step.get("pseudo") is not None:
+            rec["pseudo"] = step["pseudo"]
         log.write(json.dumps(rec) + "\n")
         log.flush()
         bar.set_postfix(loss=f"{loss_avg:.4f}", w1=f"{m['within_1']:.2f}")

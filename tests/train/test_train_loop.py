@@ -2,6 +2,7 @@
 self-supervised batches, best.pt chosen by real keypoints, and the moving average of the weights."""
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -260,3 +261,68 @@ def test_a_resumed_run_keeps_the_final_validation_of_the_run_before_as_the_best_
     loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, resume=True, real_val=[real])
     _, meta = load_checkpoint(run / "best.pt")
     assert meta["extra"]["iteration"] == 0 and meta["extra"]["real_val_within_1"] == 0.8
+
+
+def _workspace_with_depth(tmp_path):
+    """A workspace whose depth stage has run: a rendered scene with its exact depth as the maps."""
+    from cider_pipeline import workspace as ws
+    from cider_pipeline.io import mvsnet
+    from cider_pipeline.io.pfm import write_pfm
+
+    scene = generate_scene(5, SceneConfig(num_views=4, width=128, height=96, rig="ring"))
+    root = write_scene_mvsnet(scene, tmp_path / "real")
+    for i, (img, depth, cam) in enumerate(zip(scene.images, scene.depths, scene.cameras)):
+        p = ws.depth_paths(root, i)
+        p["depth"].parent.mkdir(parents=True, exist_ok=True)
+        write_image(p["color"], img)
+        mvsnet.write_cam(p["cam"], cam.extrinsic, cam.K, *scene.depth_ranges[i])
+        write_pfm(p["conf"], np.full(depth.shape, 0.9, np.float32))
+        write_pfm(p["depth"], depth.astype(np.float32))
+    return root
+
+
+def test_pseudo_labelled_batches_from_a_workspace_are_mixed_in(tmp_path):
+    real = _workspace_with_depth(tmp_path)
+    weights = []
+    for k, mix in enumerate((None, [real], [real])):
+        run = tmp_path / f"run{k}"
+        loop.main(run, "tiny", iterations=5, num_scenes=1, seed=3, progress=False,
+                  pseudo_labels=mix, pseudo_every=5, pseudo_weight=1.0)
+        loop.export_last(run, tmp_path / f"w{k}.pt")
+        weights.append(load_checkpoint(tmp_path / f"w{k}.pt")[0].state_dict())
+        if mix:
+            scene = next((run / "data" / "pseudo").iterdir())
+            info = json.loads((scene / "pseudo.json").read_text())
+            assert min(info["labelled_share"].values()) > 0.2  # exact depth: the views agree where they overlap
+            log = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+            ps = [r["pseudo"] for r in log if "pseudo" in r]
+            assert ps and all(r["loss"] > 0 for r in ps)  # iteration 5 is logged and mixed
+    name = "feature.layers.0.0.weight"
+    assert not torch.equal(weights[0][name], weights[1][name])   # the pseudo batches changed the run
+    for n, t in weights[1].items():                               # and it is still deterministic
+        assert torch.equal(t, weights[2][n]), n
+
+
+def test_pseudo_labelled_batches_leave_batch_norm_statistics_alone(tmp_path):
+    real = _workspace_with_depth(tmp_path)
+    c = loop._settings("tiny", {}, variant="cider", seed=0, data="synthetic", ema=0.0, self_supervised=None,
+                       self_every=4, self_weight=0.1, self_sparse_weight=1.0, real_val=None,
+                       pseudo_labels=[real])
+    pseudo = loop._pseudo_data(tmp_path / "run", c, 0)
+    model = CIDER()
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+    loss, terms = loop._pseudo_loss(model, pseudo, c, 0, 3, 16, "cpu")
+    loss.backward()
+    assert all(m.training for m in model.modules())
+    for k, v in model.state_dict().items():
+        if "running" in k:
+            assert torch.equal(v, before[k]), k
+    assert model.feature.layers[0][0].weight.grad is not None and terms["loss"] > 0
+
+
+def test_a_workspace_cannot_be_pseudo_labelled_and_held_out(tmp_path):
+    real = _workspace_with_depth(tmp_path)
+    with pytest.raises(CiderError, match="both trained on"):
+        loop.main(tmp_path / "run", "tiny", iterations=1, num_scenes=1, progress=False,
+                  pseudo_labels=[real], real_val=[real])

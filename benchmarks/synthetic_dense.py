@@ -52,7 +52,7 @@ def score(model, ds, num_depths: int) -> dict:
             srel = (d - gt) / gt.clamp(min=1e-12)
             rel = srel.abs()
             conf = (c >= 0.8) & m
-            fam = json.loads((Path(ds.root_of(i)) / "scene.json").read_text()).get("family", "room")
+            fam = json.loads((ds.scene_folder(i) / "scene.json").read_text()).get("family", "room")
             for key, sel in (("all", m), (fam, m), ("unseen", m & ~b["visible"])):
                 add(key, sel.sum(), ((rel < 0.01) & sel).sum(), (conf & sel).sum(),
                     ((rel >= 0.05) & conf & sel).sum(), srel[sel & (rel < 0.05)])
@@ -76,7 +76,6 @@ def main() -> None:
     data = args.data / f"{args.family}_{args.seed}"
     generate_dataset(data, args.scenes, args.seed + SEED_OFFSET, SceneConfig(family=args.family), progress=False)
     ds = MVSDataset(data, num_views=args.num_views, crop=None, augment=False)
-    ds.root_of = lambda i: data / ds.scenes[ds.samples[i][0]].name
     res = {"scenes": args.scenes, "family": args.family, "num_depths": args.num_depths,
            "num_views": args.num_views, "views": len(ds), "checkpoints": {}}
     for spec in args.checkpoints:

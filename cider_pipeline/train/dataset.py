@@ -110,6 +110,7 @@ class SceneEntry:
     views: dict[int, ViewFiles]
     pairs: dict[int, list[int]]
     layout: str
+    folder: Path | None = None  # the scene's folder (MVSNet layouts; DTU: its Rectified/scanN_train)
 
 
 def _find_file(folder: Path, stem: str, exts=IMAGE_EXTS) -> Path | None:
@@ -140,7 +141,7 @@ def _mvsnet_scene(d: Path) -> SceneEntry | None:
             mask = _find_file(mask_dir, stem, (".png",)) if mask_dir is not None else None
             views[v] = ViewFiles(img, cam, dep, mask)
     layout = "blendedmvs" if img_dir.name == "blended_images" else "mvsnet"
-    return SceneEntry(d.name, views, {r: [s for s, _ in srcs] for r, srcs in pairs.items()}, layout)
+    return SceneEntry(d.name, views, {r: [s for s, _ in srcs] for r, srcs in pairs.items()}, layout, d)
 
 
 def _dtu_scenes(root: Path) -> list[SceneEntry]:
@@ -165,7 +166,8 @@ def _dtu_scenes(root: Path) -> list[SceneEntry]:
             dep = dep_dir / f"depth_map_{v:04d}.pfm"
             if imgs and cam.is_file() and dep.is_file():
                 views[v] = ViewFiles(imgs, cam, dep)
-        out.append(SceneEntry(scan, views, {r: [s for s, _ in srcs] for r, srcs in pairs.items()}, "dtu"))
+        out.append(SceneEntry(scan, views, {r: [s for s, _ in srcs] for r, srcs in pairs.items()}, "dtu",
+                              scan_dir))
     return out
 
 
@@ -301,6 +303,10 @@ class MVSDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def scene_folder(self, index: int) -> Path | None:
+        """The folder of sample ``index``'s scene."""
+        return self.scenes[self.samples[index][0]].folder
 
     # --- helpers -----------------------------------------------------------------------------
     def _rng(self, index: int) -> np.random.Generator:

@@ -171,7 +171,7 @@ def test_blendedmvs_layout(scene, tmp_path):
         write_cam(d / "cams" / f"{i:08d}_cam.txt", cam.extrinsic, cam.K, *scene.depth_ranges[i])
     write_pair(d / "cams" / "pair.txt", scene.pairs)
     ds = MVSDataset(tmp_path, num_views=3, augment=False, crop=(128, 96))
-    assert len(ds) == 4 and ds.scenes[0].layout == "blendedmvs"
+    assert len(ds) == 4 and ds.scenes[0].layout == "blendedmvs" and ds.scene_folder(3) == d
     assert all(not str(v.image).endswith("_masked.jpg") for v in ds.scenes[0].views.values())
     b = ds[2]
     assert b["images"].shape == (3, 3, 96, 128) and b["images"].mean() > 0.05
@@ -198,6 +198,7 @@ def test_dtu_training_layout(scene, tmp_path):
     write_pair(root / "Cameras" / "pair.txt", scene.pairs)
     ds = MVSDataset(root, num_views=2, augment=False, crop=(128, 96))
     assert len(ds) == 4 and ds.scenes[0].name == "scan3" and ds.scenes[0].layout == "dtu"
+    assert ds.scene_folder(0) == root / "Rectified" / "scan3_train"
     b = ds[0]
     x0, y0 = _offset(b["K"][0], scene.cameras[0])  # K rescaled to the full-resolution image
     assert (x0, y0) == (16, 16)

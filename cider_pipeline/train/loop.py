@@ -64,13 +64,6 @@ confs = {
             "views_per_scene": 5, "val_scenes": 8, "val_every": 500, "save_every": 200,
             "log_every": 25, "normalize_loss": True, "depth_choices": [32, 48, 64, 96],
             "conf_weight": 0.0, "depth_visible_only": False},
-    "v2": {"num_views": 3, "num_depths": 48, "crop": (160, 128), "batch_size": 2,
-           "optimizer": "adam", "lr": 1e-4, "lr_decay": 0.9, "lr_decay_every": 10000,
-           "iterations": 200000, "image_size": (320, 256), "num_scenes": 400,
-           "views_per_scene": 5, "val_scenes": 8, "val_every": 500, "save_every": 100,
-           "log_every": 25, "normalize_loss": True, "depth_choices": [32, 48, 64, 96],
-           "conf_weight": 0.1, "depth_visible_only": True, "grow_scenes": 20000,
-           "scene_family": "mixed"},
     "tiny": {"num_views": 3, "num_depths": 16, "crop": (64, 64), "batch_size": 1,
              "optimizer": "adam", "lr": 1e-3, "lr_decay": 0.9, "lr_decay_every": 10000,
              "iterations": 30, "image_size": (96, 64), "num_scenes": 2,
@@ -78,6 +71,10 @@ confs = {
              "log_every": 5, "normalize_loss": True, "depth_choices": None,
              "conf_weight": 0.0, "depth_visible_only": False},
 }
+# v2: the cpu preset's scale with the confidence loss, the depth loss on visible pixels, Adam 1e-4 and a growing
+# cache of mixed scenes (docs/TRAINING.md)
+confs["v2"] = dict(confs["cpu"], optimizer="adam", lr=1e-4, iterations=200000, num_scenes=400, save_every=100,
+                   conf_weight=0.1, depth_visible_only=True, grow_scenes=20000, scene_family="mixed")
 
 
 def seed_everything(seed: int) -> None:

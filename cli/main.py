@@ -157,7 +157,8 @@ def depth_options(f):
                      help="Ignore the workspace's adapted weights (OUT/adapt/cider.pt from `cider adapt`)."),
         click.option("--max-memory", default=None,
                      help="Memory budget of the network, e.g. 8G (default: what the machine has free); "
-                          "larger views run in overlapping tiles with the same result."),
+                          "larger views run in overlapping tiles with the same result. In `cider reconstruct`, "
+                          "of fusion too (tiles of space, the same PLY)."),
         click.option("--cluster", metavar="ray[=ADDRESS]", default=None,
                      help="Compute the views on a Ray cluster: 'ray' starts one on this machine, "
                           "'ray=HOST:PORT' joins a running one (the workspace on storage every node sees, "
@@ -227,6 +228,21 @@ def _run_depth(out, o, overwrite):
                       min_source_score=o["min_source_score"], resolution=o["resolution"], device=o["device"],
                       overwrite=overwrite, use_adapted=not o.get("no_adapted"), max_memory=o.get("max_memory"),
                       cluster=cluster)
+
+
+def _fuse_scaling(o) -> dict:
+    """`cider reconstruct`'s fusion: in ``--tiles``, on the depth stage's ``--cluster``, within its
+    ``--max-memory`` (which chooses the tiles when --tiles does not)."""
+    kw = {"tiles": o.get("tiles")}
+    if o.get("cluster") is not None:
+        with signals_held():
+            from cider_pipeline import depth_cluster
+        kw["cluster"] = depth_cluster.parse_cluster(o["cluster"], o.get("workers"))
+    if o.get("max_memory") is not None and o.get("tiles") is None:
+        with signals_held():
+            from cider_pipeline.device import parse_memory
+        kw["max_memory"] = parse_memory(o["max_memory"])
+    return kw
 
 
 def _run_fuse(out, o, overwrite, output=None, tiles=None, cluster=None, max_memory=None):
@@ -493,6 +509,10 @@ def adapt(out, preset, checkpoint, device, overwrite, **kw):
               help="Run `cider adapt` (self-supervised fine-tuning on these photos) before depth.")
 @click.option("--adapt-preset", type=click.Choice(["fast", "default"]), default="default", show_default=True,
               help="Preset of --adapt.")
+@click.option("--tiles", metavar="N|AxB[xC]", default=None,
+              help="Fuse in tiles of space (as `cider fuse --tiles`): the same PLY bytes, memory of a tile's views "
+                   "and points. With --cluster the tiles run on the cluster too (default: 2 per worker); with "
+                   "--max-memory and no --tiles, as many tiles as keep fusion within the budget.")
 @click.option("--mesh", "do_mesh", is_flag=True, help="Run `cider mesh` (a triangle mesh) after fuse.")
 @click.option("--mesh-preset", type=click.Choice(["fast", "default", "high"]), default="default",
               show_default=True, help="Preset of --mesh.")
@@ -524,7 +544,7 @@ def _reconstruct(ctx, photos, out, overwrite, o):
     times["depth"] = time.time() - t
     _report_depth(d)
     t = time.time()
-    f = _run_fuse(out, o, overwrite)
+    f = _run_fuse(out, o, overwrite, **_fuse_scaling(o))
     times["fuse"] = time.time() - t
     _report_fuse(f)
     if o.get("do_mesh"):

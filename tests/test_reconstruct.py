@@ -1,4 +1,5 @@
-"""End to end: `cider reconstruct` on six photos of the bundled example (slow: ~1 min)."""
+"""End to end: `cider reconstruct` on six photos of the bundled example, resumed, fused again in tiles (slow:
+~1 min)."""
 import shutil
 
 import numpy as np
@@ -42,4 +43,10 @@ def test_reconstruct_six_views_then_resume(tmp_path):
     code, text = run(*args)
     assert code == 0, text
     assert "sfm: up to date" in text and "depth: 0 views computed, 6 up to date" in text, text
+    assert (out / "fused.ply").read_bytes() == before
+    # fusion in tiles of space: only fusion runs again, and gives the same bytes
+    (out / "fused.ply").unlink()
+    code, text = run(*args, "--tiles", "2x2")
+    assert code == 0, text
+    assert "depth: 0 views computed, 6 up to date" in text and "in 4 tiles (2x2x1)" in text, text
     assert (out / "fused.ply").read_bytes() == before

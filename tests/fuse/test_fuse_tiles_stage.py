@@ -157,3 +157,69 @@ def test_tiles_that_must_fuse_the_whole_scene_say_so(sphere_ws, monkeypatch, cap
     assert (root / ws.FUSED).read_bytes() == one_bytes
     assert s["tiles"]["undecided"] == 0
     assert "4 of 4 tiles had to fuse the whole scene" in caplog.text
+
+
+def _tile_worker_pids() -> list[int]:
+    """Process ids of this process's Ray workers while they run a tile (Ray names a worker's process
+    after the task it runs; the local cluster's processes descend from this one)."""
+    import os
+    from pathlib import Path
+
+    def parent(pid):
+        try:
+            return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            return 0
+
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if cmd.startswith(b"ray::_tile_task"):
+                p = int(d.name)
+                while p > 1 and p != os.getpid():
+                    p = parent(p)
+                if p == os.getpid():
+                    pids.append(int(d.name))
+    return pids
+
+
+@pytest.mark.slow  # Ray starting, and tiles of 640x480 maps
+@needs_ray
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="finds the worker in /proc")
+def test_a_worker_killed_mid_tile_and_the_run_still_gives_the_local_bytes(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    root = tmp_path / "ws"
+    make_workspace(root, n=12, W=640, H=480)
+    fuse.main(root, progress=False)
+    one_bytes = (root / ws.FUSED).read_bytes()
+    result = {}
+
+    def fuse_on_cluster():
+        try:
+            result["summary"] = fuse.main(root, progress=False, tiles=16, overwrite=True,
+                                          cluster=depth_cluster.RayCluster(None, 2, 1))
+        except BaseException as e:  # noqa: BLE001 - reported below
+            result["error"] = e
+
+    thread = threading.Thread(target=fuse_on_cluster)
+    thread.start()
+    killed, deadline = None, time.time() + 240
+    while killed is None and thread.is_alive() and time.time() < deadline:
+        pids = _tile_worker_pids()
+        if pids:  # a worker in the middle of a tile
+            killed = pids[0]
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.01)
+    thread.join(timeout=600)
+    assert killed is not None, "no worker was seen running a tile"
+    assert "error" not in result, result.get("error")
+    assert result["summary"]["tiles"]["count"] >= 16  # 16, or the few more a grid needs
+    assert (root / ws.FUSED).read_bytes() == one_bytes

@@ -647,6 +647,8 @@ def check(out):
               help="A workspace of real photos (from `cider sfm`) held out from training: best.pt is the "
                    "checkpoint whose depth agrees best (share within 1 %) with its SfM keypoints, instead of "
                    "the best on the synthetic validation; repeatable.")
+@click.option("--val-every", type=int, default=None,
+              help="Validate (and choose best.pt) every this many iterations (default: the preset's).")
 @click.option("--pseudo-labels", "pseudo_labels", multiple=True, type=click.Path(),
               help="A workspace of real photos whose depth stage has run: its own depth where its views "
                    "agree becomes labels (RUN_DIR/data/pseudo/), whose batches add a supervised loss "

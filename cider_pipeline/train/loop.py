@@ -238,7 +238,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
          self_weight: float = 0.1, self_sparse_weight: float = 1.0, real_val=None,
          ema: float = 0.0, conf_weight: float | None = None, grow_scenes: int | None = None,
          scene_family: str | None = None, texture_dir=None, pseudo_labels=None,
-         pseudo_every: int = 2, pseudo_weight: float = 1.0) -> dict:
+         pseudo_every: int = 2, pseudo_weight: float = 1.0, val_every: int | None = None) -> dict:
     """Train (or resume training) into ``run_dir``; returns a summary with the best validation.
 
     ``self_supervised``: workspaces (``cider sfm`` outputs, real photos with cameras, no GT
@@ -274,7 +274,7 @@ def main(run_dir, conf: str = "paper", *, data: str = "synthetic", iterations: i
     c = _settings(conf, {"iterations": iterations, "num_depths": num_depths, "crop": crop,
                          "batch_size": batch_size, "optimizer": optimizer, "lr": lr,
                          "num_scenes": num_scenes, "conf_weight": conf_weight,
-                         "grow_scenes": grow_scenes, "scene_family": scene_family,
+                         "grow_scenes": grow_scenes, "scene_family": scene_family, "val_every": val_every,
                          "texture_dir": None if texture_dir is None else str(texture_dir)},
                   variant=variant, seed=seed, data=data, ema=ema, self_supervised=self_supervised,
                   self_every=self_every, self_weight=self_weight,
@@ -311,6 +311,8 @@ def _settings(conf: str, overrides: dict, *, variant: str, seed: int, data: str,
         if v is not None:
             c[k] = v
     c["variant"], c["seed"], c["data"] = variant, seed, data
+    if int(c["val_every"]) < 1:
+        raise CiderError(f"--val-every must be >= 1, got {c['val_every']}")
     if not 0 <= ema < 1:
         raise CiderError(f"--ema must be in [0, 1), got {ema}")
     if ema:

@@ -326,3 +326,12 @@ def test_a_workspace_cannot_be_pseudo_labelled_and_held_out(tmp_path):
     with pytest.raises(CiderError, match="both trained on"):
         loop.main(tmp_path / "run", "tiny", iterations=1, num_scenes=1, progress=False,
                   pseudo_labels=[real], real_val=[real])
+
+
+def test_val_every_sets_the_validation_schedule(tmp_path):
+    run = tmp_path / "run"
+    loop.main(run, "tiny", iterations=4, num_scenes=1, progress=False, val_every=2)
+    log = [json.loads(ln) for ln in (run / "log.jsonl").read_text().splitlines()]
+    assert {r["iter"] for r in log if "val" in r} == {2, 4}
+    with pytest.raises(CiderError, match="--val-every"):
+        loop.main(tmp_path / "run2", "tiny", iterations=1, num_scenes=1, progress=False, val_every=0)

@@ -142,3 +142,30 @@ def grey_network_input(imgs, cams, dmin, dmax, size):
     return NetworkInput(images=images, K=T([c.K for c in cams]), R=T([c.R for c in cams]),
                         t=T([c.t for c in cams]), depth_min=torch.tensor([dmin]),
                         depth_max=torch.tensor([dmax]), ref_camera=cams[0], size=size)
+
+
+def _parent_pid(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def ray_worker_pids(name: bytes) -> list[int]:
+    """Process ids of this process's Ray workers whose process is named ``name`` (Ray names a
+    worker's process after the actor's class, ``ray::DepthWorker``, or the task it runs,
+    ``ray::_tile_task``); the local cluster's processes descend from this one. Linux (/proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if cmd.startswith(name):
+                p = int(d.name)
+                while p > 1 and p != os.getpid():
+                    p = _parent_pid(p)
+                if p == os.getpid():
+                    pids.append(int(d.name))
+    return pids

@@ -20,7 +20,7 @@ from cider_pipeline import depth, depth_cluster, sfm
 from cider_pipeline import workspace as ws
 from cider_pipeline.utils import CiderError, read_json
 
-from conftest import EXAMPLE, one_line_error, run
+from conftest import EXAMPLE, one_line_error, ray_worker_pids, run
 
 NAMES = [f"templeSR{i:04d}.png" for i in range(1, 11)]
 NO_RAY = "ray is not installed (pip install 'cider-mvs[cluster]')"
@@ -93,30 +93,9 @@ def test_cluster_run_is_byte_identical_to_a_local_run_and_resumes(ray_session, t
     assert again["computed"] == 0 and again["skipped"] == len(NAMES)
 
 
-def _parent(pid: int) -> int:
-    try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-    except (OSError, ValueError, IndexError):
-        return 0
-
-
 def worker_pids() -> list[int]:
-    """Process ids of the depth workers of this process's Ray session (Ray names an actor's
-    process after its class; the local cluster's processes descend from this one)."""
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if cmd.startswith(b"ray::DepthWorker"):
-                p = int(d.name)
-                while p > 1 and p != os.getpid():
-                    p = _parent(p)
-                if p == os.getpid():
-                    pids.append(int(d.name))
-    return pids
+    """Process ids of the depth workers of this process's Ray session."""
+    return ray_worker_pids(b"ray::DepthWorker")
 
 
 @pytest.mark.slow

@@ -13,7 +13,7 @@ from cider_pipeline.fuse import parts
 from cider_pipeline.fuse import tiles as tiling
 from cider_pipeline.utils import CiderError
 
-from conftest import one_line_error, run
+from conftest import one_line_error, ray_worker_pids, run
 from test_fuse_main import make_workspace
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
@@ -159,34 +159,6 @@ def test_tiles_that_must_fuse_the_whole_scene_say_so(sphere_ws, monkeypatch, cap
     assert "4 of 4 tiles had to fuse the whole scene" in caplog.text
 
 
-def _tile_worker_pids() -> list[int]:
-    """Process ids of this process's Ray workers while they run a tile (Ray names a worker's process
-    after the task it runs; the local cluster's processes descend from this one)."""
-    import os
-    from pathlib import Path
-
-    def parent(pid):
-        try:
-            return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            return 0
-
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if cmd.startswith(b"ray::_tile_task"):
-                p = int(d.name)
-                while p > 1 and p != os.getpid():
-                    p = parent(p)
-                if p == os.getpid():
-                    pids.append(int(d.name))
-    return pids
-
-
 @pytest.mark.slow  # Ray starting, and tiles of 640x480 maps
 @needs_ray
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="finds the worker in /proc")
@@ -213,7 +185,7 @@ def test_a_worker_killed_mid_tile_and_the_run_still_gives_the_local_bytes(tmp_pa
     thread.start()
     killed, deadline = None, time.time() + 240
     while killed is None and thread.is_alive() and time.time() < deadline:
-        pids = _tile_worker_pids()
+        pids = ray_worker_pids(b"ray::_tile_task")
         if pids:  # a worker in the middle of a tile
             killed = pids[0]
             os.kill(killed, signal.SIGKILL)

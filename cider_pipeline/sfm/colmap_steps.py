@@ -69,6 +69,21 @@ SECOND_PASS = {
     "features": {"domain_size_pooling": True, "estimate_affine_shape": True},
 }
 
+#: What the third pass changes over the preset when the first two leave photos unregistered
+#: (:func:`third_pass_conf`; shared cameras as in the second pass).  Made for nearly
+#: textureless objects seen through a long lens (the dino: a 3310 px focal length on 640 px
+#: photos, 150-370 SIFT keypoints a photo): more keypoints (a lower SIFT peak threshold), more
+#: matches on the weak links of the view graph (guided matching), photos registered from fewer
+#: 2D-3D inliers, and pinhole cameras (:func:`third_pass_camera_model`).  Lowe's ratio at 0.9
+#: registered more but once built a wrong model and made matching 20x slower; contrast-enhanced
+#: extraction images (``contrast_clip_limit``) doubled the keypoints but not the registrations.
+#: docs/BENCHMARKS.md, "SfM registration".
+THIRD_PASS = {
+    "features": {"peak_threshold": 0.002},
+    "matching": {"guided_matching": True},
+    "mapping": {"abs_pose_min_num_inliers": 12, "abs_pose_min_inlier_ratio": 0.1},
+}
+
 #: SIFT options a preset's ``features`` may set (pycolmap's ``SiftExtractionOptions``; COLMAP's
 #: defaults where absent)
 SIFT_OPTIONS = ("peak_threshold", "edge_threshold", "first_octave", "num_octaves", "octave_resolution",
@@ -119,8 +134,25 @@ def auto_matcher(cfg: dict, num_images: int, explicit: str | None) -> dict:
 
 def second_pass_conf(cfg: dict) -> dict:
     """``cfg`` (a resolved preset) with :data:`SECOND_PASS`'s options over its sections."""
+    return _over(cfg, SECOND_PASS)
+
+
+def third_pass_conf(cfg: dict) -> dict:
+    """``cfg`` (a resolved preset) with :data:`THIRD_PASS`'s options over its sections."""
+    return _over(cfg, THIRD_PASS)
+
+
+def third_pass_camera_model(camera_model: str) -> str:
+    """The third pass's camera model: ``camera_model`` if it is a pinhole, else SIMPLE_PINHOLE.
+    With a narrow field of view bundle adjustment cannot pin lens distortion down: on the dino
+    (a 3310 px focal length on 640 px photos) it drove SIMPLE_RADIAL's k to -9 on the first
+    pair, a camera the mapper then rejects as bogus, and registration stopped at 3 photos."""
+    return camera_model if camera_model in colmap_io.PINHOLE_MODELS else "SIMPLE_PINHOLE"
+
+
+def _over(cfg: dict, changes: dict) -> dict:
     out = copy.deepcopy(cfg)
-    for section, options in SECOND_PASS.items():
+    for section, options in changes.items():
         out.setdefault(section, {}).update(options)
     return out
 
@@ -220,6 +252,8 @@ def match_features(database: Path, cfg: dict, num_threads: int, spatial_pairing=
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = int(num_threads)
     options.guided_matching = bool(cfg.get("guided_matching", False))
+    if "max_ratio" in cfg:  # Lowe's ratio test (COLMAP's default 0.8)
+        options.sift.max_ratio = float(cfg["max_ratio"])
     matcher = cfg["matcher"]
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(database, matching_options=options)

@@ -5,8 +5,8 @@ and ``inputs``: what the record compares) and how to make it (``reconstruct(run_
 which returns a :class:`Reconstructed`: a pinhole model and its images).  So the stage checks
 its record once and writes its workspace once, whatever the mode:
 
-* :func:`full_sfm`: the usable photos less duplicates, SIFT features, matching, mapping (a second pass with
-  stronger settings when the first leaves photos unregistered), the largest model undistorted
+* :func:`full_sfm`: the usable photos less duplicates, SIFT features, matching, mapping (a second and a
+  third pass with stronger settings while photos stay unregistered), the largest model undistorted
   to PINHOLE;
 * :func:`with_known_cameras` (``--cameras``): calibrated cameras, points by triangulation;
 * :func:`import_colmap_model` (``--from-colmap``): an existing model, undistorted if needed.
@@ -26,11 +26,12 @@ from typing import Callable
 from ..io import colmap as colmap_io
 from ..utils import CiderError, file_fingerprint, import_pycolmap
 from .colmap_steps import (auto_matcher, extract_features_by_camera, map_images, match_features, model_stats,
-                           pick_largest, reported_as, second_pass_conf, undistort, write_other_models)
+                           pick_largest, reported_as, second_pass_conf, third_pass_camera_model,
+                           third_pass_conf, undistort, write_other_models)
 from .known_cameras import (TRIANGULATION, camera_inputs, cameras_hash, load_known_cameras,
                             triangulate_known)
-from .photos import (MIN_REGISTERED, NEAR_DUPLICATE_MAD, camera_groups, check_single_camera, list_images, prepare_photos,
-                     skip_duplicates)
+from .photos import (MIN_REGISTERED, NEAR_DUPLICATE_MAD, camera_groups, check_single_camera, list_images,
+                     prepare_photos, skip_duplicates, write_contrast_copies)
 
 logger = logging.getLogger("cider")
 
@@ -78,7 +79,7 @@ def timed(times: dict, key: str):
 class SfmPass:
     """One pass of feature extraction, matching and mapping in its own folder."""
 
-    number: int  # 1: the preset's settings; 2: the stronger ones of .colmap_steps.SECOND_PASS
+    number: int  # 1: the preset's settings; 2, 3: the stronger ones of .colmap_steps.SECOND_PASS, THIRD_PASS
     folder: Path  # holds database.db and models/N
     recs: dict  # {N: pycolmap.Reconstruction}
     in_db: set[str]  # the photos COLMAP read
@@ -117,8 +118,10 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
     Its run makes a first pass with ``cfg`` in ``RUN/pass1`` (``database.db``, ``models/N``);
     when that leaves photos unregistered and ``second_pass`` is on, a second pass in
     ``RUN/pass2`` with :func:`.colmap_steps.second_pass_conf` and one camera per group of
-    photos that agree (:func:`.photos.camera_groups`).  The pass whose largest model registers
-    more photos is kept (ties: the lower mean reprojection error; an error below
+    photos that agree (:func:`.photos.camera_groups`); when both leave photos unregistered, a
+    third in ``RUN/pass3`` with :func:`.colmap_steps.third_pass_conf`, the same cameras, and
+    :func:`.colmap_steps.third_pass_camera_model` (see :func:`run_passes`).  The pass whose
+    largest model registers more photos is kept (ties: the lower mean reprojection error; an error below
     :data:`.photos.MIN_REGISTERED`), its database and models moved to ``RUN/``, its largest
     model undistorted; its other models are reported, and with ``all_models`` written as
     workspaces of their own.  The summary's ``passes`` reports each pass.
@@ -127,9 +130,14 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
     names, duplicates = skip_duplicates(image_dir, names)
     skipped = skipped + duplicates
     cfg = auto_matcher(cfg, len(names), matcher)
-    strong = second_pass_conf(cfg)
+    strong, third = second_pass_conf(cfg), third_pass_conf(cfg)
+    third_model = third_pass_camera_model(camera_model)
+    extra = [(2, strong, camera_model, "DSP-SIFT with affine shapes, shared cameras"),
+             (3, third, third_model, f"more keypoints, guided matching, fewer inliers to register, {third_model}")
+             ] if second_pass else []
     settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,
                 "single_camera": bool(single_camera), "second_pass": strong if second_pass else None,
+                "third_pass": dict(third, camera_model=third_model) if second_pass else None,
                 "near_duplicate_mad": NEAR_DUPLICATE_MAD}
     if all_models:
         settings["all_models"] = True
@@ -142,18 +150,14 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
         first = _sfm_pass(1, run_dir / "pass1", image_dir, photos, names, cfg, mapper=mapper,
                           camera_model=camera_model, cameras="single" if single_camera else "exif",
                           num_threads=num_threads, progress=progress, times=times)
-        passes = [first]
-        if second_pass and first.registered < len(first.in_db):
-            logger.warning("sfm: %d of %d photos registered; a second pass with stronger settings "
-                           "(DSP-SIFT with affine shapes, shared cameras)",
-                           first.registered, len(first.in_db))
-            passes.append(_sfm_pass(2, run_dir / "pass2", image_dir, photos, names, strong, mapper=mapper,
-                                    camera_model=camera_model, cameras="single" if single_camera else "agree",
-                                    num_threads=num_threads, progress=progress, times=times))
+        passes = run_passes(first, extra, lambda number, conf, model: _sfm_pass(
+            number, run_dir / f"pass{number}", image_dir, photos, names, conf, mapper=mapper,
+            camera_model=model, cameras="single" if single_camera else "agree", num_threads=num_threads,
+            progress=progress, times=times))
         kept = pick_pass(passes)
         if len(passes) > 1:
-            logger.info("sfm: pass 1 registered %d, pass 2 %d; keeping pass %d", passes[0].registered,
-                        passes[1].registered, kept.number)
+            logger.info("sfm: %s; keeping pass %d",
+                        ", ".join(f"pass {p.number} registered {p.registered}" for p in passes), kept.number)
         for name in ("database.db", "models"):
             (kept.folder / name).rename(run_dir / name)
         recs = kept.recs
@@ -170,6 +174,22 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
 
     inputs = _image_inputs(image_dir, names + [d["name"] for d in duplicates])  # a changed copy counts
     return Mode(settings, inputs, len(names) + len(skipped), reconstruct, skipped_images=skipped)
+
+
+def run_passes(first: SfmPass, extra: list[tuple], run_pass: Callable[[int, dict, str], SfmPass]
+               ) -> list[SfmPass]:
+    """``first`` and the passes of ``extra`` (``(number, conf, camera_model, what)`` each, in
+    order) that ``run_pass(number, conf, camera_model)`` makes while the best pass so far
+    (:func:`pick_pass`) leaves photos unregistered."""
+    passes = [first]
+    for number, conf, model, what in extra:
+        best = pick_pass(passes)
+        if best.registered >= len(best.in_db):
+            break
+        logger.warning("sfm: %d of %d photos registered; pass %d with stronger settings (%s)",
+                       best.registered, len(best.in_db), number, what)
+        passes.append(run_pass(number, conf, model))
+    return passes
 
 
 def pick_pass(passes: list[SfmPass]) -> SfmPass:
@@ -191,7 +211,9 @@ def _sfm_pass(number: int, folder: Path, image_dir: Path, photos: Path, names: l
     groups = camera_groups(image_dir, photos, names, cameras)
     logger.info("sfm: pass %d: extracting features from %d images (%d cameras)", number, len(names), len(groups))
     with timed(times, "extract" + suffix), reported_as(f"{image_dir}: feature extraction"):
-        extract_features_by_camera(database, photos, groups, cfg["features"], camera_model, num_threads)
+        clip = cfg["features"].get("contrast_clip_limit")
+        source = photos if clip is None else write_contrast_copies(photos, folder / "features", names, clip)
+        extract_features_by_camera(database, source, groups, cfg["features"], camera_model, num_threads)
     in_db, unreadable = _images_read_by_colmap(database, image_dir, names, warn=number == 1)
     logger.info("sfm: pass %d: matching (%s)", number, cfg["matching"]["matcher"])
     with timed(times, "match" + suffix), reported_as(f"{database}: feature matching"):

@@ -190,6 +190,34 @@ def prepare_photos(image_dir, dest, names, max_side: int | None = MAX_IMAGE_SIDE
     return rewritten
 
 
+#: Tiles of the contrast enhancement (:func:`enhance_contrast`): the image is split into this many
+#: tiles a side, each with its own histogram equalisation (clipped), blended between tiles.
+CLAHE_TILES = 8
+
+
+def enhance_contrast(grey: np.ndarray, clip_limit: float, tiles: int = CLAHE_TILES) -> np.ndarray:
+    """``grey`` (8-bit, one channel) with its local contrast raised: OpenCV's contrast-limited
+    adaptive histogram equalisation (CLAHE) over ``tiles`` x ``tiles`` tiles, each tile's
+    histogram clipped at ``clip_limit`` times its mean bin before equalising."""
+    if grey.ndim != 2 or grey.dtype != np.uint8:
+        raise ValueError("enhance_contrast: needs an 8-bit grey image")
+    return cv2.createCLAHE(clipLimit=float(clip_limit), tileGridSize=(int(tiles), int(tiles))).apply(grey)
+
+
+def write_contrast_copies(photo_dir, dest, names, clip_limit: float) -> Path:
+    """``dest/NAME`` for each of ``names``: the grey photo of ``photo_dir`` (the copies COLMAP
+    reads) with :func:`enhance_contrast`, at the same size and under the same name, for feature
+    extraction only (the model, the undistortion and the workspace keep ``photo_dir``'s)."""
+    src, dest = Path(photo_dir), Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        grey = cv2.cvtColor(read_image(src / name), cv2.COLOR_RGB2GRAY)
+        params = [cv2.IMWRITE_JPEG_QUALITY, 100] if Path(name).suffix.lower() in (".jpg", ".jpeg") else []
+        if not cv2.imwrite(str(dest / name), enhance_contrast(grey, clip_limit), params):
+            raise CiderError(f"{dest / name}: could not write the contrast-enhanced copy")
+    return dest
+
+
 def check_single_camera(image_dir, names) -> None:
     """``--single-camera`` needs photos of one size: a clear error naming two that differ."""
     sizes = {}

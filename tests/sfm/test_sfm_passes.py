@@ -80,9 +80,12 @@ def test_a_weak_first_pass_is_followed_by_a_second_that_is_kept(tmp_path, monkey
                         {**SECOND_PASS["features"], "max_num_features": 4096})
     s = sfm.main(photos, tmp_path / "ws", {"features": {"max_num_features": 40, "max_image_size": 640}},
                  num_threads=2, progress=False)
-    first, second = s["passes"]
+    first, second = s["passes"][:2]  # a third pass runs only if the second leaves photos unregistered
+    assert len(s["passes"]) == (2 if second["registered"] == 6 else 3)
     assert first["pass"] == 1 and not first["kept"] and first["registered"] < 6
-    assert second["pass"] == 2 and second["kept"] and second["registered"] == s["registered"] > first["registered"]
+    assert second["pass"] == 2 and second["registered"] > first["registered"]
+    kept = [p for p in s["passes"] if p["kept"]]
+    assert len(kept) == 1 and kept[0]["registered"] == s["registered"] == max(p["registered"] for p in s["passes"])
     assert second["cameras"] == second["shared_cameras"] == 1 and first["shared_cameras"] == 0
     assert first["cameras"] == 6 and s["camera_groups"][0]["images"] == 6
     assert {"extract", "match", "map", "extract_2", "match_2", "map_2"} <= set(s["stage_times"])

@@ -106,7 +106,9 @@ def sfm_options(f):
         click.option("--second-pass/--no-second-pass", default=True, show_default=True,
                      help="When the first SfM pass leaves photos unregistered, run a second one with "
                           "stronger settings (DSP-SIFT with affine shapes, one camera per size and "
-                          "EXIF camera) and keep the pass that registers more."),
+                          "EXIF camera), and a third (more keypoints, guided matching, fewer inliers to "
+                          "register, pinhole cameras) if photos still stay unregistered; keep the pass "
+                          "that registers more."),
         click.option("--max-image-size", type=int, default=None,
                      help="Longest image side for feature extraction (default: the preset's)."),
         click.option("--frames", type=int, default=None,
@@ -334,8 +336,8 @@ def sfm(ctx, photos, out, overwrite, **o):
     depth ranges, and writes COLMAP and MVSNet formats. Unreadable, tiny, byte-identical and
     near-identical photos are skipped with a warning; rotated (EXIF), 16-bit, grayscale, palette
     and CMYK photos are read upright as 8-bit RGB. Photos whose size and EXIF camera agree share
-    a camera with the EXIF focal length as prior. When photos stay unregistered, a second pass
-    with stronger settings runs (--no-second-pass: not). A video's frames are chosen by camera
+    a camera with the EXIF focal length as prior. When photos stay unregistered, a second and
+    then a third pass with stronger settings run (--no-second-pass: neither). A video's frames are chosen by camera
     motion and sharpness (--frames N), written to OUT/sfm/frames and matched sequentially.
     """
     with running(out):

@@ -47,11 +47,15 @@ def _observations(visibility: list[np.ndarray], num_views: int) -> tuple[np.ndar
 
 
 def pair_scores(cameras: list[Camera], points: np.ndarray, visibility: list[np.ndarray],
-                theta0: float = THETA0, sigma1: float = SIGMA1, sigma2: float = SIGMA2) -> np.ndarray:
+                theta0: float = THETA0, sigma1: float = SIGMA1, sigma2: float = SIGMA2,
+                chunk: int = 1 << 20) -> np.ndarray:
     """The symmetric (N, N) matrix of view-selection scores (zero diagonal).
 
-    Work and memory are linear in the number of (view pair, shared point) terms: for each
-    view i, every observation of the points it sees by a later view j > i.
+    Work is linear in the number of (view pair, shared point) terms: for each view i, every
+    observation of the points it sees by a later view j > i.  They are taken ``chunk`` at a time
+    (in the same order, so the sums are the same to the bit), so the memory beyond the inputs
+    does not grow with them: a long sequence whose points are all seen by all views has about
+    N^3 terms.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = len(cameras)
@@ -66,20 +70,27 @@ def pair_scores(cameras: list[Camera], points: np.ndarray, visibility: list[np.n
         if len(pts) == 0:
             continue
         first, count = starts[pts], starts[pts + 1] - starts[pts]
-        offsets = np.repeat(first - (np.cumsum(count) - count), count)
-        obs = offsets + np.arange(count.sum())  # all observations of the points of view i
-        later = view_of[obs] > i
-        j, p = view_of[obs][later], pt_of[obs][later]
-        if len(j) == 0:
-            continue
-        X = points[p]
-        ri = centers[i] - X
-        rj = centers[j] - X
-        cos = np.einsum("pk,pk->p", ri, rj) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1))
-        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        sigma = np.where(theta <= theta0, sigma1, sigma2)
-        w = np.exp(-((theta - theta0) ** 2) / (2.0 * sigma ** 2))
-        s = np.bincount(j, weights=w, minlength=n)
+        ends = np.cumsum(count)
+        s = np.zeros(n)
+        lo = 0
+        while lo < len(pts):  # points lo:hi, about `chunk` observations
+            hi = max(int(np.searchsorted(ends, ends[lo] - count[lo] + chunk, side="right")), lo + 1)
+            c = count[lo:hi]
+            offsets = np.repeat(first[lo:hi] - (np.cumsum(c) - c), c)
+            obs = offsets + np.arange(c.sum())  # the observations of these points
+            lo = hi
+            later = view_of[obs] > i
+            j, p = view_of[obs][later], pt_of[obs][later]
+            if len(j) == 0:
+                continue
+            X = points[p]
+            ri = centers[i] - X
+            rj = centers[j] - X
+            cos = np.einsum("pk,pk->p", ri, rj) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1))
+            theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+            sigma = np.where(theta <= theta0, sigma1, sigma2)
+            w = np.exp(-((theta - theta0) ** 2) / (2.0 * sigma ** 2))
+            np.add.at(s, j, w)  # in order, as one bincount over all of them would add
         scores[i, i + 1:] = s[i + 1:]
         scores[i + 1:, i] = s[i + 1:]
     return scores

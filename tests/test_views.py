@@ -137,3 +137,15 @@ def test_select_sources_drops_sources_far_below_the_best():
     # a pair file without real scores keeps its order and count
     assert select_sources([(2, 0.0), (1, 0.0), (4, 0.0)], 2) == [2, 1]
     assert select_sources([], 4) == [] and select_sources(srcs, 0) == []
+
+
+def test_scores_taken_in_chunks_are_the_same_to_the_bit():
+    rng = np.random.default_rng(3)
+    n = 12
+    cams = [Camera(np.eye(3), np.eye(3), rng.normal(size=3), 10, 10) for _ in range(n)]
+    points = rng.normal(size=(400, 3)) * 5
+    vis = [np.nonzero(rng.random(400) < 0.6)[0] for _ in range(n)]
+    whole = pair_scores(cams, points, vis)
+    for chunk in (1, 7, 1000):
+        assert np.array_equal(pair_scores(cams, points, vis, chunk=chunk), whole)
+    assert np.all(whole[np.triu_indices(n, 1)] > 0)

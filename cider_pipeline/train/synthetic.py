@@ -46,7 +46,11 @@ and, in half of the scenes, JPEG encoding at quality 50-95.
 Outputs: :class:`Scene` (images, depths with 0 = invalid, cameras, depth ranges, pairs,
 backgrounds), :func:`write_scene_mvsnet` (MVSNet layout, plus ``masks/`` of the background)
 and :func:`generate_dataset` (many scenes, resumable, each scene written to a temporary
-folder then renamed).
+folder then renamed).  :func:`generate_dataset` writes every view as soon as it is rendered
+(``generate_scene(..., sink=...)``), so a scene's images are never all in memory; only the
+view selection for ``pair.txt`` needs all depth maps and grows with the number of views (its
+cost with the square of it): ``view_selection=False`` skips it (no ``pair.txt``), for long
+sequences that only feed SfM (benchmarks/sfm_scale.py).  The bytes written are the same either way.
 """
 from __future__ import annotations
 
@@ -150,11 +154,14 @@ class SceneConfig:
 
 @dataclass
 class Scene:
+    """One scene's views.  Made with a ``sink`` (:func:`generate_scene`), ``images`` and
+    ``backgrounds`` are empty and ``depths`` is empty too without view selection (the views went
+    to the sink); without view selection ``pairs`` is None."""
     images: list[np.ndarray]                  # HxWx3 uint8 RGB
     depths: list[np.ndarray]                  # HxW float32, z along the optical axis, 0 invalid
     cameras: list[Camera]                     # depth_range set too
     depth_ranges: list[tuple[float, float]]
-    pairs: list[list[tuple[int, float]]]      # pairs[ref] = [(src, score), ...] best first
+    pairs: list[list[tuple[int, float]]] | None  # pairs[ref] = [(src, score), ...] best first
     info: dict = field(default_factory=dict)
     backgrounds: list[np.ndarray] | None = None  # HxW bool, True = background hit; None: room
 
@@ -688,9 +695,14 @@ class PhotoLook:
                 "specular": [ob.specular for ob in objects]}
 
 
-def generate_scene(seed, config: SceneConfig | None = None) -> Scene:
+def generate_scene(seed, config: SceneConfig | None = None, sink=None, view_selection: bool = True) -> Scene:
     """A random scene and its views; identical for the same ``seed`` (int, sequence of ints,
     ``np.random.SeedSequence``) and config.
+
+    ``sink``: called as ``sink(k, image, depth, camera, background)`` for every view as soon as
+    it is rendered (camera with its depth range; background None for room scenes); the views
+    are then not kept in the Scene, except the depth maps that view selection needs.
+    ``view_selection=False``: no pairs (``Scene.pairs`` None), and nothing per view is kept.
 
     The main stream ``default_rng(seed)`` draws the scene; family 'mixed' draws the family
     from child stream 7 of the seed and the photo-like look from child stream 11, so a room
@@ -710,11 +722,12 @@ def generate_scene(seed, config: SceneConfig | None = None) -> Scene:
     if config.photo_look == "all" or (config.photo_look == family == "tabletop"):
         look = PhotoLook(np.random.default_rng(_child_seed(seed, 11)), config)
     if family == "tabletop":
-        return tabletop_scene(rng, config, photos, look)
-    return room_scene(rng, config, photos, look)
+        return tabletop_scene(rng, config, photos, look, sink, view_selection)
+    return room_scene(rng, config, photos, look, sink, view_selection)
 
 
-def room_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None) -> Scene:
+def room_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None,
+               sink=None, view_selection: bool = True) -> Scene:
     """Objects at random poses inside a textured room that encloses the cameras."""
     rig = config.rig if config.rig != "random" else RIGS[int(rng.integers(len(RIGS)))]
     K = _intrinsics(rng, config)
@@ -743,7 +756,7 @@ def room_scene(rng: np.random.Generator, config: SceneConfig, photos, look: Phot
     light["position"] = light["position"] * scale
     renderer = Renderer(objects, config.num_threads)
 
-    images, depths = [], []
+    images, depths, ranges = [], [], []
     for k, cam in enumerate(cams):
         lv = dict(light)
         if config.appearance_changes:
@@ -755,11 +768,16 @@ def room_scene(rng: np.random.Generator, config: SceneConfig, photos, look: Phot
         if look is not None:
             rgb = look.linear(rgb, k)
         img = finish_image(rgb, rng, config)
-        images.append(look.encode(img) if look is not None else img)
-        depths.append(depth)
-    ranges = [depth_range_of(d, config.depth_percentiles, config.depth_margins) for d in depths]
-    cams = [dataclasses.replace(c, depth_range=r) for c, r in zip(cams, ranges)]
-    pairs = select_pairs(depths, cams, config.max_sources)
+        img = look.encode(img) if look is not None else img
+        ranges.append(depth_range_of(depth, config.depth_percentiles, config.depth_margins))
+        cams[k] = dataclasses.replace(cam, depth_range=ranges[-1])
+        if sink is not None:
+            sink(k, img, depth, cams[k], None)
+        else:
+            images.append(img)
+        if sink is None or view_selection:
+            depths.append(depth)
+    pairs = select_pairs(depths, cams, config.max_sources) if view_selection else None
     info = {"family": "room", "rig": rig, "scale": scale, "num_objects": len(objects) - 6,
             "shapes": [ob.name for ob in objects[:-6]],
             "textures": [ob.texture.kind for ob in objects]}
@@ -932,7 +950,8 @@ def _uniform_background(kind: str, rng: np.random.Generator, center, radius: flo
                        smooth=False, name=f"background_{kind}", unlit=True)
 
 
-def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None) -> Scene:
+def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: PhotoLook | None,
+                   sink=None, view_selection: bool = True) -> Scene:
     """1-3 objects on a table or turntable before a background, seen from a ring or cap.
 
     The camera distance frames the objects (35-75 % of the smaller half field of view), then
@@ -1032,7 +1051,7 @@ def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: 
     renderer = Renderer(everything, config.num_threads)
     fg = np.arange(len(objects) + 1)
 
-    images, depths, backgrounds = [], [], []
+    images, depths, backgrounds, ranges = [], [], [], []
     for k, cam in enumerate(cams):
         lv = dict(light)
         if config.appearance_changes:
@@ -1049,15 +1068,20 @@ def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: 
         if look is not None:
             rgb = look.linear(rgb, k)
         img = finish_image(rgb, rng, config)
-        images.append(look.encode(img) if look is not None else img)
-        depths.append(depth)
-        backgrounds.append(~np.isin(ids, fg))
-    ranges = [depth_range_of(d, config.depth_percentiles, config.depth_margins, ~b)
-              for d, b in zip(depths, backgrounds)]
-    for d, b, (dmin, dmax) in zip(depths, backgrounds, ranges):
-        d[b & ((d < dmin) | (d > dmax))] = 0.0
-    cams = [dataclasses.replace(c, depth_range=r) for c, r in zip(cams, ranges)]
-    pairs = select_pairs(depths, cams, config.max_sources)
+        img = look.encode(img) if look is not None else img
+        bg = ~np.isin(ids, fg)
+        dmin, dmax = depth_range_of(depth, config.depth_percentiles, config.depth_margins, ~bg)
+        depth[bg & ((depth < dmin) | (depth > dmax))] = 0.0
+        ranges.append((dmin, dmax))
+        cams[k] = dataclasses.replace(cam, depth_range=ranges[-1])
+        if sink is not None:
+            sink(k, img, depth, cams[k], bg)
+        else:
+            images.append(img)
+            backgrounds.append(bg)
+        if sink is None or view_selection:
+            depths.append(depth)
+    pairs = select_pairs(depths, cams, config.max_sources) if view_selection else None
     info = {"family": "tabletop", "rig": rig, "background": background, "table": table.name,
             "scale": scale, "num_objects": len(objects), "shapes": [ob.name for ob in objects],
             "textures": [ob.texture.kind for ob in objects + [table] + back],
@@ -1065,7 +1089,7 @@ def tabletop_scene(rng: np.random.Generator, config: SceneConfig, photos, look: 
             "camera_distance": float(D * scale)}
     if look is not None:
         info.update(look.info(objects))
-    return Scene(images, depths, cams, ranges, pairs, info, backgrounds)
+    return Scene(images, depths, cams, ranges, pairs, info, backgrounds if sink is None else [])
 
 
 # --- writing ---------------------------------------------------------------------------------
@@ -1075,21 +1099,37 @@ def write_scene_mvsnet(scene: Scene, out_dir, extra_info: dict | None = None) ->
     ``masks/NNNNNNNN.png`` (255 = background; when the scene has backgrounds), ``pair.txt``
     and ``scene.json`` (written last) under ``out_dir``."""
     out = Path(out_dir)
-    for sub in ("images", "cams", "depths"):
+    for i, (img, depth, cam) in enumerate(zip(scene.images, scene.depths, scene.cameras)):
+        write_view(out, i, img, depth, cam, None if scene.backgrounds is None else scene.backgrounds[i])
+    return write_scene_files(scene, out, extra_info)
+
+
+def write_view(out_dir, i: int, img: np.ndarray, depth: np.ndarray, cam: Camera, background=None) -> None:
+    """View ``i`` of a scene under ``out_dir``: image, cam (with ``cam.depth_range``), depth and,
+    when ``background`` is given, its mask (a :func:`generate_scene` sink)."""
+    out = Path(out_dir)
+    for sub in ("images", "cams", "depths") + (("masks",) if background is not None else ()):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    for i, (img, depth, cam, (dmin, dmax)) in enumerate(
-            zip(scene.images, scene.depths, scene.cameras, scene.depth_ranges)):
-        write_image(out / "images" / f"{i:08d}.png", img)
-        write_cam(out / "cams" / cam_filename(i), cam.extrinsic, cam.K, dmin, dmax)
-        write_pfm(out / "depths" / f"{i:08d}.pfm", depth)
-    if scene.backgrounds is not None:
-        (out / "masks").mkdir(parents=True, exist_ok=True)
-        for i, bg in enumerate(scene.backgrounds):
-            write_image(out / "masks" / f"{i:08d}.png", np.where(bg, 255, 0).astype(np.uint8))
-    write_pair(out / "pair.txt", scene.pairs)
+    dmin, dmax = cam.depth_range
+    write_image(out / "images" / f"{i:08d}.png", img)
+    write_cam(out / "cams" / cam_filename(i), cam.extrinsic, cam.K, dmin, dmax)
+    write_pfm(out / "depths" / f"{i:08d}.pfm", depth)
+    if background is not None:
+        write_image(out / "masks" / f"{i:08d}.png", np.where(background, 255, 0).astype(np.uint8))
+
+
+def write_scene_files(scene: Scene, out_dir, extra_info: dict | None = None) -> Path:
+    """``pair.txt`` (unless the scene has no pairs) and ``scene.json`` (last) of a scene whose
+    views are written (:func:`write_view`)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if scene.pairs is not None:
+        write_pair(out / "pair.txt", scene.pairs)
     info = dict(scene.info)
     info.update(extra_info or {})
-    info["num_views"] = len(scene.images)
+    if scene.pairs is None:
+        info["pairs"] = False
+    info["num_views"] = len(scene.cameras)
     write_json(out / "scene.json", info)
     return out
 
@@ -1112,8 +1152,11 @@ def scene_is_complete(path) -> bool:
 
 
 def generate_dataset(out_dir, num_scenes: int, seed: int = 0, config: SceneConfig | None = None,
-                     progress: bool = True) -> list[Path]:
+                     progress: bool = True, view_selection: bool = True) -> list[Path]:
     """Write ``out_dir/scene_00000`` ... ``scene_{num_scenes-1}``, skipping complete scenes.
+
+    Views are written as they are rendered; ``view_selection=False``: no ``pair.txt`` (scene.json
+    says ``"pairs": false``), and memory does not grow with the number of views.
 
     Scene ``i`` uses seed ``[seed, i]``, so a resumed or extended run makes the same scenes.
     Each scene is written to ``.scene_NNNNN.tmp-PID-*`` and renamed when complete; leftovers
@@ -1139,8 +1182,11 @@ def generate_dataset(out_dir, num_scenes: int, seed: int = 0, config: SceneConfi
         t0 = time.perf_counter()
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-{os.getpid()}-", dir=out))
         try:
-            scene = generate_scene([int(seed), i], config)
-            write_scene_mvsnet(scene, tmp, {"seed": [int(seed), i], "config": dataclasses.asdict(config)})
+            def sink(k, img, depth, cam, background, tmp=tmp):
+                write_view(tmp, k, img, depth, cam, background)
+
+            scene = generate_scene([int(seed), i], config, sink=sink, view_selection=view_selection)
+            write_scene_files(scene, tmp, {"seed": [int(seed), i], "config": dataclasses.asdict(config)})
             if final.exists():
                 if scene_is_complete(final):  # another process finished it meanwhile
                     shutil.rmtree(tmp, ignore_errors=True)

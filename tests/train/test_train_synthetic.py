@@ -343,3 +343,67 @@ def test_written_tabletop_scene_has_masks_and_reads(tmp_path):
     assert 0 < float(item["mask"].float().mean()) < 1  # background without depth
     room = generate_scene(0, SceneConfig(**SMALL))
     assert not (write_scene_mvsnet(room, tmp_path / "room") / "masks").exists()
+
+
+# --- views written as they are rendered ------------------------------------------------------------
+
+@pytest.mark.parametrize("family", ["room", "tabletop"])
+def test_sink_gets_the_views_of_the_scene(family):
+    cfg = SceneConfig(family=family, photo_look="all", **SMALL)
+    ref = generate_scene(6, cfg)
+    got = []
+    streamed = generate_scene(6, cfg, sink=lambda k, img, d, cam, bg: got.append((k, img, d.copy(), cam, bg)))
+    assert [g[0] for g in got] == list(range(cfg.num_views)) and streamed.images == []
+    for k, img, d, cam, bg in got:
+        np.testing.assert_array_equal(img, ref.images[k])
+        np.testing.assert_array_equal(d, ref.depths[k])
+        assert np.array_equal(cam.P, ref.cameras[k].P) and cam.depth_range == ref.depth_ranges[k]
+        if family == "tabletop":
+            np.testing.assert_array_equal(bg, ref.backgrounds[k])
+        else:
+            assert bg is None
+    assert streamed.pairs == ref.pairs and streamed.depth_ranges == ref.depth_ranges
+    # without view selection: no pairs, and nothing of the views is kept
+    bare = generate_scene(6, cfg, sink=lambda *a: None, view_selection=False)
+    assert bare.pairs is None and bare.depths == [] and bare.images == []
+    assert bare.depth_ranges == ref.depth_ranges
+
+
+def test_dataset_without_view_selection(tmp_path):
+    cfg = SceneConfig(**SMALL)
+    a = generate_dataset(tmp_path / "a", 1, seed=2, config=cfg, progress=False)[0]
+    b = generate_dataset(tmp_path / "b", 1, seed=2, config=cfg, progress=False, view_selection=False)[0]
+    assert (a / "pair.txt").is_file() and not (b / "pair.txt").exists()
+    for sub in ("images", "cams", "depths"):
+        for f in sorted((a / sub).iterdir()):
+            assert f.read_bytes() == (b / sub / f.name).read_bytes(), f
+    import json
+    info_a, info_b = json.loads((a / "scene.json").read_text()), json.loads((b / "scene.json").read_text())
+    assert "pairs" not in info_a and info_b.pop("pairs") is False and info_a == info_b
+
+
+def test_memory_does_not_grow_with_the_views(tmp_path, monkeypatch):
+    import tracemalloc
+    from cider_pipeline.train import synthetic
+    views, W, H = 40, 32, 24
+    held, peaks = [], []
+    write_view = synthetic.write_view
+
+    def traced_write_view(out, k, *args):
+        write_view(out, k, *args)
+        held.append(tracemalloc.get_traced_memory()[0])  # what stays allocated after view k
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.reset_peak()
+
+    monkeypatch.setattr(synthetic, "write_view", traced_write_view)
+    cfg = SceneConfig(width=W, height=H, num_views=views, rig="sideways", num_objects=(1, 1))
+    tracemalloc.start()
+    try:
+        generate_dataset(tmp_path, 1, seed=1, config=cfg, progress=False, view_selection=False)
+    finally:
+        tracemalloc.stop()
+    assert len(held) == views
+    # what keeping the views would add: an image (uint8 RGB) and a depth map (float32) each
+    kept = (views - 1) * W * H * (3 + 4)
+    assert max(held) - held[0] < kept / 10, (max(held) - held[0], kept)
+    assert max(peaks[1:]) - peaks[1] < kept / 10, (max(peaks[1:]) - peaks[1], kept)

@@ -98,8 +98,9 @@ def sfm_options(f):
         click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential", "spatial"]),
                      default="auto", show_default=True,
                      help="Feature matching: auto = the preset's (exhaustive) up to 100 images, sequential above."),
-        click.option("--mapper", type=click.Choice(["incremental", "global"]), default="incremental",
-                     show_default=True, help="COLMAP incremental or global mapping."),
+        click.option("--mapper", type=click.Choice(["auto", "incremental", "global"]), default="auto",
+                     show_default=True,
+                     help="COLMAP mapping: auto = incremental up to 100 images, global above."),
         click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
                      help="COLMAP camera model for the photos (SIMPLE_RADIAL, PINHOLE, OPENCV, ...)."),
         click.option("--single-camera", is_flag=True, help="All photos share one camera (same lens and size)."),
@@ -211,7 +212,8 @@ def _run_sfm(photos, out, o, overwrite, verbose, progress=True):
 
     return sfm.main(
         photos, out, o["sfm_preset"], matcher=None if o["matcher"] == "auto" else o["matcher"],
-        mapper=o["mapper"], camera_model=o["camera_model"], single_camera=o["single_camera"],
+        mapper=None if o["mapper"] == "auto" else o["mapper"], camera_model=o["camera_model"],
+        single_camera=o["single_camera"],
         max_image_size=o["max_image_size"], num_threads=o["num_threads"], from_colmap=o["from_colmap"],
         cameras=o["cameras"], all_models=o["all_models"], second_pass=o.get("second_pass", True),
         frames=o.get("frames"), overwrite=overwrite, verbose=verbose, progress=progress)

@@ -71,7 +71,7 @@ MAPPERS = ("incremental", "global")
 
 
 def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
-         mapper: str = "incremental", camera_model: str = "SIMPLE_RADIAL",
+         mapper: str | None = None, camera_model: str = "SIMPLE_RADIAL",
          single_camera: bool = False, max_image_size: int | None = None, num_threads: int = -1,
          from_colmap=None, min_points_per_view: int = 10, num_sources: int = 10,
          overwrite: bool = False, verbose: bool = False, progress: bool = True,
@@ -88,7 +88,8 @@ def main(image_dir, out_dir, conf="default", *, matcher: str | None = None,
     points come from SIFT features, matching (the preset's matcher; ``spatial`` pairs by the
     camera centres) and triangulation with the poses and intrinsics held fixed
     (``OUT/sfm/database.db``, ``OUT/sfm/models/0``).  ``camera_model``, ``single_camera``
-    and ``mapper`` do not apply then.
+    and ``mapper`` do not apply then.  ``mapper`` None: incremental, global above
+    :data:`~.colmap_steps.AUTO_INCREMENTAL_MAX_IMAGES` images (:func:`~.colmap_steps.auto_mapper`).
 
     ``image_dir`` may be a video file (:data:`.video.VIDEO_EXTENSIONS`): its frames, chosen by
     camera motion and sharpness (``frames``: how many), are written to ``OUT/sfm/frames`` and
@@ -179,7 +180,7 @@ def check_options(image_dir: Path, out: Path, *, from_colmap, cameras, mapper: s
     if frames is not None and not is_video(image_dir):
         raise CiderError(f"{image_dir}: --frames is for a video; this is not one "
                          f"(video files: {', '.join(sorted(VIDEO_EXTENSIONS))})")
-    if mapper not in MAPPERS:
+    if mapper is not None and mapper not in MAPPERS:
         raise CiderError(f"unknown mapper '{mapper}' (choose one of {', '.join(MAPPERS)})")
     if mapper == "global" and not hasattr(pycolmap, "global_mapping"):
         raise CiderError(f"this pycolmap ({pycolmap.__version__}) has no global mapper; use --mapper incremental")

@@ -3,7 +3,9 @@
 * **Presets and the matcher.**  :data:`confs` holds the named presets (``fast``, ``default``,
   ``high``: feature, matching and mapping options); :func:`resolve_conf` applies ``--matcher``
   and ``--max-image-size``; :func:`auto_matcher` switches the presets' exhaustive matcher to
-  sequential above :data:`AUTO_EXHAUSTIVE_MAX_IMAGES` images when no matcher was chosen.
+  sequential above :data:`AUTO_EXHAUSTIVE_MAX_IMAGES` images when no matcher was chosen, and
+  :func:`auto_mapper` picks the global mapper above :data:`AUTO_INCREMENTAL_MAX_IMAGES` when no
+  mapper was chosen.
 * **Steps.**  :func:`extract_features` (SIFT into ``database.db``; by camera group:
   :func:`extract_features_by_camera`), :func:`match_features`
   (exhaustive, sequential or spatial), :func:`map_images` (incremental or global mapping into
@@ -85,6 +87,13 @@ MAPPER_THRESHOLDS = ("init_min_num_inliers", "init_max_error", "init_min_tri_ang
 #: other cheap matchers need a vocabulary tree (a download) or GPS positions.
 AUTO_EXHAUSTIVE_MAX_IMAGES = 100
 
+#: With the mapper left to cider ("auto"), sets of more images than this are mapped by COLMAP's
+#: global mapper instead of the incremental one: on a 200-frame sequence the incremental mapper
+#: took 83 % of SfM's time and the global one a fraction of that at the same pose error
+#: (docs/BENCHMARKS.md, "SfM at scale").  Smaller sets keep the incremental mapper (not measured
+#: better there).
+AUTO_INCREMENTAL_MAX_IMAGES = 100
+
 
 # --- the preset and the matcher ------------------------------------------------------------------
 
@@ -115,6 +124,18 @@ def auto_matcher(cfg: dict, num_images: int, explicit: str | None) -> dict:
                     num_images, AUTO_EXHAUSTIVE_MAX_IMAGES)
         cfg["matching"]["matcher"] = "sequential"
     return cfg
+
+
+def auto_mapper(num_images: int, explicit: str | None) -> str:
+    """The mapper: ``explicit`` when one was chosen (not None), else global for sets of more than
+    :data:`AUTO_INCREMENTAL_MAX_IMAGES` images (when this pycolmap has it) and incremental below."""
+    if explicit is not None:
+        return explicit
+    if num_images > AUTO_INCREMENTAL_MAX_IMAGES and hasattr(import_pycolmap(), "global_mapping"):
+        logger.info("sfm: %d images (> %d): global mapping (--mapper incremental to override)",
+                    num_images, AUTO_INCREMENTAL_MAX_IMAGES)
+        return "global"
+    return "incremental"
 
 
 def second_pass_conf(cfg: dict) -> dict:

@@ -25,8 +25,9 @@ from typing import Callable
 
 from ..io import colmap as colmap_io
 from ..utils import CiderError, file_fingerprint, import_pycolmap
-from .colmap_steps import (auto_matcher, extract_features_by_camera, map_images, match_features, model_stats,
-                           pick_largest, reported_as, second_pass_conf, undistort, write_other_models)
+from .colmap_steps import (auto_mapper, auto_matcher, extract_features_by_camera, map_images, match_features,
+                           model_stats, pick_largest, reported_as, second_pass_conf, undistort,
+                           write_other_models)
 from .known_cameras import (TRIANGULATION, camera_inputs, cameras_hash, load_known_cameras,
                             triangulate_known)
 from .photos import (MIN_REGISTERED, NEAR_DUPLICATE_MAD, camera_groups, check_single_camera, list_images, prepare_photos,
@@ -108,11 +109,12 @@ class SfmPass:
                 "seconds": round(self.seconds, 3), "kept": kept}
 
 
-def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, camera_model: str,
+def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str | None, camera_model: str,
              single_camera: bool, all_models: bool, num_threads: int, progress: bool,
              num_sources: int, min_points_per_view: int, second_pass: bool = True) -> Mode:
     """SfM on the photos of ``image_dir`` with the resolved preset ``cfg`` (``matcher``: the
-    one chosen explicitly, else None: see :func:`.colmap_steps.auto_matcher`).
+    one chosen explicitly, else None: see :func:`.colmap_steps.auto_matcher`; ``mapper`` the same,
+    :func:`.colmap_steps.auto_mapper`).
 
     Its run makes a first pass with ``cfg`` in ``RUN/pass1`` (``database.db``, ``models/N``);
     when that leaves photos unregistered and ``second_pass`` is on, a second pass in
@@ -127,6 +129,7 @@ def full_sfm(image_dir: Path, cfg: dict, matcher: str | None, *, mapper: str, ca
     names, duplicates = skip_duplicates(image_dir, names)
     skipped = skipped + duplicates
     cfg = auto_matcher(cfg, len(names), matcher)
+    mapper = auto_mapper(len(names), mapper)
     strong = second_pass_conf(cfg)
     settings = {"mode": "sfm", "conf": cfg, "mapper": mapper, "camera_model": camera_model,
                 "single_camera": bool(single_camera), "second_pass": strong if second_pass else None,

@@ -4,7 +4,8 @@ import pycolmap
 import pytest
 
 from cider_pipeline.sfm import colmap_steps
-from cider_pipeline.sfm.colmap_steps import AUTO_EXHAUSTIVE_MAX_IMAGES, auto_matcher, resolve_conf
+from cider_pipeline.sfm.colmap_steps import (AUTO_EXHAUSTIVE_MAX_IMAGES, AUTO_INCREMENTAL_MAX_IMAGES, auto_mapper,
+                                             auto_matcher, resolve_conf)
 from cider_pipeline.utils import CiderError
 
 
@@ -38,6 +39,18 @@ def test_auto_matcher_switches_large_sets_to_sequential():
     # an explicit choice is kept
     cfg = resolve_conf("default", matcher="exhaustive")
     assert auto_matcher(cfg, n + 1, "exhaustive")["matching"]["matcher"] == "exhaustive"
+
+
+def test_auto_mapper_maps_large_sets_globally(monkeypatch):
+    n = AUTO_INCREMENTAL_MAX_IMAGES
+    assert n >= AUTO_EXHAUSTIVE_MAX_IMAGES  # sets that are matched exhaustively are mapped incrementally
+    assert auto_mapper(2, None) == auto_mapper(n, None) == "incremental"
+    assert auto_mapper(n + 1, None) == "global"
+    # an explicit choice is kept, whatever the size
+    assert auto_mapper(n + 1, "incremental") == "incremental" and auto_mapper(3, "global") == "global"
+    # a pycolmap without a global mapper keeps the incremental one
+    monkeypatch.delattr(pycolmap, "global_mapping")
+    assert auto_mapper(n + 1, None) == "incremental"
 
 
 def test_spatial_matching_needs_gps(tmp_path):

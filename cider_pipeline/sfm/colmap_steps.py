@@ -82,7 +82,8 @@ MAPPER_THRESHOLDS = ("init_min_num_inliers", "init_max_error", "init_min_tri_ang
                      "abs_pose_min_inlier_ratio", "abs_pose_max_error", "max_reg_trials")
 
 #: With the matcher left to the preset ("auto"), sets of more images than this are matched
-#: sequentially (each image with the next ``sequential_overlap`` in name order) instead of
+#: sequentially (each image with those 1, 2, 4, ... 2^(``sequential_overlap`` - 1) places after it in
+#: name order: pycolmap's quadratic overlap) instead of
 #: exhaustively: exhaustive matching grows with the square of the image count.  pycolmap 4.2.1's
 #: other cheap matchers need a vocabulary tree (a download) or GPS positions.
 AUTO_EXHAUSTIVE_MAX_IMAGES = 100

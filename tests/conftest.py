@@ -169,3 +169,19 @@ def ray_worker_pids(name: bytes) -> list[int]:
                 if p == os.getpid():
                     pids.append(int(d.name))
     return pids
+
+
+def kill_a_worker(thread, name: bytes, ready=lambda: True, timeout: float = 120.0, poll: float = 0.05) -> int | None:
+    """While ``thread`` runs: SIGKILL the first of :func:`ray_worker_pids` ``(name)`` seen once
+    ``ready()`` holds; returns its pid (None if none was seen within ``timeout`` seconds)."""
+    import signal
+    import time
+
+    deadline = time.time() + timeout
+    while thread.is_alive() and time.time() < deadline:
+        pids = ray_worker_pids(name) if ready() else []
+        if pids:
+            os.kill(pids[0], signal.SIGKILL)
+            return pids[0]
+        time.sleep(poll)
+    return None

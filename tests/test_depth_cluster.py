@@ -4,13 +4,10 @@ bytes of a local run with the same thread count, still does when a worker is kil
 an address nothing answers at is a one-line error.  One Ray session serves the module.
 """
 import importlib.util
-import os
 import shutil
-import signal
 import socket
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -20,7 +17,7 @@ from cider_pipeline import depth, depth_cluster, sfm
 from cider_pipeline import workspace as ws
 from cider_pipeline.utils import CiderError, read_json
 
-from conftest import EXAMPLE, one_line_error, ray_worker_pids, run
+from conftest import EXAMPLE, kill_a_worker, one_line_error, ray_worker_pids, run
 
 NAMES = [f"templeSR{i:04d}.png" for i in range(1, 11)]
 NO_RAY = "ray is not installed (pip install 'cider-mvs[cluster]')"
@@ -115,15 +112,8 @@ def test_a_worker_killed_mid_run_and_the_run_still_completes_identically(ray_ses
 
     thread = threading.Thread(target=compute)
     thread.start()
-    killed = None
-    deadline = time.time() + 120
-    while killed is None and thread.is_alive() and time.time() < deadline:
-        record = ws.read_record(root, "depth") or {}
-        pids = worker_pids()
-        if len(record.get("views") or {}) >= 1 and pids:  # a view done: the workers are at work
-            killed = pids[0]
-            os.kill(killed, signal.SIGKILL)
-        time.sleep(0.05)
+    killed = kill_a_worker(thread, b"ray::DepthWorker",  # once a view is done: the workers are at work
+                           ready=lambda: len((ws.read_record(root, "depth") or {}).get("views") or {}) >= 1)
     thread.join(timeout=300)
     assert killed is not None, "no worker was seen at work"
     assert "error" not in result, result.get("error")

@@ -13,7 +13,7 @@ from cider_pipeline.fuse import parts
 from cider_pipeline.fuse import tiles as tiling
 from cider_pipeline.utils import CiderError
 
-from conftest import one_line_error, ray_worker_pids, run
+from conftest import kill_a_worker, one_line_error, run
 from test_fuse_main import make_workspace
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
@@ -163,10 +163,7 @@ def test_tiles_that_must_fuse_the_whole_scene_say_so(sphere_ws, monkeypatch, cap
 @needs_ray
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="finds the worker in /proc")
 def test_a_worker_killed_mid_tile_and_the_run_still_gives_the_local_bytes(tmp_path):
-    import os
-    import signal
     import threading
-    import time
 
     root = tmp_path / "ws"
     make_workspace(root, n=12, W=640, H=480)
@@ -183,13 +180,7 @@ def test_a_worker_killed_mid_tile_and_the_run_still_gives_the_local_bytes(tmp_pa
 
     thread = threading.Thread(target=fuse_on_cluster)
     thread.start()
-    killed, deadline = None, time.time() + 240
-    while killed is None and thread.is_alive() and time.time() < deadline:
-        pids = ray_worker_pids(b"ray::_tile_task")
-        if pids:  # a worker in the middle of a tile
-            killed = pids[0]
-            os.kill(killed, signal.SIGKILL)
-        time.sleep(0.01)
+    killed = kill_a_worker(thread, b"ray::_tile_task", timeout=240, poll=0.01)  # a worker in the middle of a tile
     thread.join(timeout=600)
     assert killed is not None, "no worker was seen running a tile"
     assert "error" not in result, result.get("error")

@@ -56,47 +56,30 @@ class PseudoSettings:
     reduce: int = 2
 
 
-def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    return u + 0.5, v + 0.5
-
-
-def _backproject(cam: Camera, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """World points (3, n) of pixel coordinates (u, v) at depths d (z in the camera)."""
-    Kinv = np.linalg.inv(cam.K)
-    rays = Kinv @ np.stack([u, v, np.ones_like(u)])
-    return cam.R.T @ (rays * d - cam.t[:, None])
-
-
-def _project(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    p = cam.K @ (cam.R @ X + cam.t[:, None])
-    z = p[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return p[0] / z, p[1] / z, z
-
-
 def consistent_count(depth: np.ndarray, cam: Camera, sources: list[tuple[np.ndarray, Camera]],
                      max_rel_depth_diff: float = 0.01, max_reproj_error: float = 1.0) -> np.ndarray:
     """(H, W) number of ``sources`` (depth map, camera) consistent with each pixel of ``depth``
     by the forward-backward check (module doc); pixels without depth count 0."""
     h, w = depth.shape
-    u, v = _pixel_grid(h, w)
+    if (cam.width, cam.height) != (w, h):
+        raise ValueError(f"consistent_count: a {w}x{h} depth map with a {cam.width}x{cam.height} camera")
     d = depth.astype(np.float64)
     ok = np.isfinite(d) & (d > 0)
     count = np.zeros((h, w), np.int32)
-    uu, vv, dd = u[ok], v[ok], d[ok]
-    X = _backproject(cam, uu, vv, dd)
+    uv, dd = cam.pixel_grid()[ok], d[ok]
+    X = cam.backproject(uv, dd)
     for sdepth, scam in sources:
-        us, vs, zs = _project(scam, X)
+        ps, zs = scam.project(X)
+        us, vs = ps[:, 0], ps[:, 1]
         sh, sw = sdepth.shape
         inside = (zs > 0) & (us >= 0) & (us < sw) & (vs >= 0) & (vs < sh)
         xs = np.clip(np.floor(np.nan_to_num(us)).astype(np.int64), 0, sw - 1)
         ys = np.clip(np.floor(np.nan_to_num(vs)).astype(np.int64), 0, sh - 1)
         ds = sdepth[ys, xs].astype(np.float64)
         inside &= np.isfinite(ds) & (ds > 0)
-        Xs = _backproject(scam, xs + 0.5, ys + 0.5, np.where(inside, ds, 1.0))
-        ur, vr, zr = _project(cam, Xs)
-        err = np.hypot(ur - uu, vr - vv)
+        Xs = scam.backproject(np.stack([xs + 0.5, ys + 0.5], -1), np.where(inside, ds, 1.0))
+        pr, zr = cam.project(Xs)
+        err = np.linalg.norm(pr - uv, axis=1)
         rel = np.abs(zr - dd) / dd
         good = inside & (err < max_reproj_error) & (rel < max_rel_depth_diff)
         count[ok] += good
